@@ -217,6 +217,10 @@ class LearnedDynamics:
 
     def linearize(self, X, U, params=None):
         W_last, b_last = self.check_last_layer(params)
+        return self._linearize_network(X, U, W_last, b_last)
+
+    def _linearize_network(self, X, U, W_last, b_last):
+        """``X_next, A, B`` of the network step in its own input frame (see :meth:`linearize`)."""
         mdl, M = self.model, X.shape[0]
         flipped = X[:, 6] < 0  # the network sees the canonical quaternion (q_w >= 0)
         any_flipped = bool(flipped.any())
