@@ -105,6 +105,10 @@ class ActiveLearningOptions:
             ``input_delay_steps``.
         compiled: run the UT and the one-point forward passes compiled (almpc.uncertainty.fast);
             False: the numpy reference (same results to round-off, ~10x slower).
+        fixed_state_weights: None (the config's Q_x, the paper's) or 13 diagonal state weights
+            ``[p (3), v (3), q_wxyz (4), w (3)]`` (>= 0, finite) used as Q_x on every stage instead;
+            for controllers without uncertainty awareness (static, static_ol). The Table V control
+            run: Static with the time-mean of Static+UA's weights (experiments.paper.run_ua_ablation).
     """
 
     N: int = 20
@@ -129,8 +133,15 @@ class ActiveLearningOptions:
     diagnostics: bool = True
     compiled: bool = True
     measured_input: bool = True
+    fixed_state_weights: tuple | None = None
 
     def __post_init__(self):
+        if self.fixed_state_weights is not None:
+            w = np.asarray(self.fixed_state_weights, float)
+            if w.shape != (NX,) or not np.all(np.isfinite(w)) or not np.all(w >= 0):
+                raise ValueError(f"fixed_state_weights: expected None or {NX} finite weights >= 0 "
+                                 f"[p, v, q_wxyz, w], got {self.fixed_state_weights}")
+            object.__setattr__(self, "fixed_state_weights", tuple(float(v) for v in w))  # hashable
         if self.learner not in LEARNERS:
             raise ValueError(f"learner: expected one of {LEARNERS}, got {self.learner!r}")
         if self.epistemic and self.learner != "rls":
@@ -195,6 +206,17 @@ def estimate_std_of(scenario) -> tuple:
     return tuple(max(float(s), 1e-6) for s in stds)
 
 
+def _fixed_weight_fields(options: ActiveLearningOptions, uncertainty_aware: bool) -> dict:
+    """MPCConfig Q_x fields for ``options.fixed_state_weights`` (``{}`` when None)."""
+    if options.fixed_state_weights is None:
+        return {}
+    if uncertainty_aware:
+        raise ValueError("fixed_state_weights: only for controllers without uncertainty awareness "
+                         "(static, static_ol); the UA weights replace Q_x every step")
+    w = np.asarray(options.fixed_state_weights, float)
+    return {"p_weights": w[0:3], "v_weights": w[3:6], "q_weights": w[6:10], "w_weights": w[10:13]}
+
+
 class ActiveLearningMPC:
     """MPC whose learned model adapts online and whose state weights follow the model's uncertainty.
 
@@ -224,7 +246,8 @@ class ActiveLearningMPC:
         self.uncertainty_aware, self.online_learning = uncertainty_aware, online_learning
         self._lag = int(round(ratio))
         opt = self.options
-        self.config = MPCConfig.for_vehicle(vehicle, N=opt.N, horizon=opt.horizon)
+        self.config = MPCConfig.for_vehicle(vehicle, N=opt.N, horizon=opt.horizon,
+                                            **_fixed_weight_fields(opt, uncertainty_aware))
         self.solver = MPCSolver(self.config, LearnedDynamics(model))
         self.ut = UnscentedTransform(opt.alpha, opt.kappa, opt.beta)
         # compiled UT and one-point forward pass (same results as the numpy reference to round-off)
