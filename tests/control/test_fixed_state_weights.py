@@ -65,6 +65,22 @@ def test_the_weights_reach_every_stage_of_the_mpc(name, model, ref):
     np.testing.assert_array_equal(c.diagnostics["state_weights"], w)  # what the runner logs
 
 
+def test_ua_scales_every_stage_alike_so_the_logged_stage_0_row_is_what_the_mpc_uses(model, ref):
+    # the Table V control averages the logged row (stage 0, which the QP ignores); this holds it
+    # equal to stages 1..N
+    from almpc.experiments.closed_loop import initial_state
+
+    c = make_controller("static_ua", PAPER_QUADROTOR, ref, model=model)
+    x = initial_state(PAPER_QUADROTOR, ref)
+    c.reset(x)
+    rng = np.random.default_rng(2)
+    for k in range(3):
+        c.step(0.01 * k, x + 1e-3 * rng.standard_normal(13) * np.r_[np.ones(6), np.zeros(4), np.ones(3)])
+    assert c._weights.shape == (c.config.N + 1, 13)
+    assert not np.allclose(c.diagnostics["state_weights"], c.config.state_weights)
+    np.testing.assert_array_equal(c._weights, np.tile(c.diagnostics["state_weights"], (c.config.N + 1, 1)))
+
+
 def test_the_default_weights_reproduce_plain_static_bit_for_bit():
     # a short flight with the shipped model in the noisy default scenario (same seed)
     default = tuple(MPCConfig().state_weights)

@@ -4,7 +4,8 @@
 payload         Fig. 6a / Sec. V-C: six controllers, 75 g on a 0.8 m cable, circle of radius 1 m
 mixed_props     Fig. 6b: six controllers, four different propellers, hover at 0.5 m
 wind            Fig. 6c: six controllers, gusty wind (peaks near 3 m/s), hover at 0.5 m
-ua_ablation     Table V: Static vs Static+UA on the six test trajectories
+ua_ablation     Table V: Static vs Static+UA on the six test trajectories, and Static with the
+                UA flight's time-mean weights (control: constant re-weighting vs time variation)
 loops           Fig. 5: Static, Static+UA, Static+OL, Adaptive over many loops (per-loop RMSE)
 mass_growth     Fig. 8: Adaptive on the circle, +25 g every 10 s (forward error per 10 s window)
 hyperparams     Tables VII-IX: batch size x learning rate, RMSE after 1, k and n loops (reduced grid)
@@ -78,10 +79,12 @@ def _row(result: FlightResult, **extra) -> dict:
             "step_ms_median": result.summary()["step_total_ms_median"]}
 
 
-def _fly(cfg: ExperimentConfig, model, **setup) -> FlightResult:
+def _fly(cfg: ExperimentConfig, model, log_subdir: str = "", **setup) -> FlightResult:
+    """One flight; with ``cfg.save_logs`` its log goes to ``<out>/logs/<log_subdir>/`` (variants of
+    one controller would otherwise share a file name)."""
     options = {**cfg.options, **setup.pop("options", {})}
     setup = FlightSetup(seed=cfg.seed, model_path=cfg.model_path, options=options, **setup)
-    logs = Path(cfg.out) / "logs" if cfg.save_logs else None
+    logs = Path(cfg.out) / "logs" / log_subdir if cfg.save_logs else None
     return fly(setup, model=model, out_dir=logs)
 
 
@@ -136,17 +139,83 @@ UA_VARIANTS = (
 )
 
 
+FIXED_SUFFIX = "_fixed_weights"
+
+
+def time_mean_state_weights(result: FlightResult) -> tuple:
+    """Arithmetic time-mean ``(13,)`` of a flight's logged state weights (steps with finite weights).
+
+    The log holds stage 0's row of the ``(N+1, 13)`` stage weights. The QP ignores stage 0 (``x_0``
+    is fixed), but ActiveLearningMPC's stages share one base Q_x (no terminal weights) and UA scales
+    every stage by the same per-component ratio, so this row equals the weights of stages 1..N, the
+    ones the MPC uses (tested). Arithmetic: the cost is linear in the weights, so this constant Q_x
+    gives the same time-averaged cost as the UA weights for the same errors.
+    """
+    w = np.asarray(result.state_weights, float)
+    w = w[np.all(np.isfinite(w), axis=1)] if w.ndim == 2 else w[:0]
+    if not len(w):
+        raise ValueError(f"state_weights: the {result.controller!r} flight logged no finite weights")
+    return tuple(float(v) for v in w.mean(axis=0))
+
+
 def run_ua_ablation(cfg: ExperimentConfig) -> list[dict]:
+    """Table V. After every Static+UA flight, its control: Static with ``fixed_state_weights`` = the
+    time-mean of that flight's weights (same seed and trajectory; row ``<variant>_fixed_weights``)."""
     variants = [v for v in UA_VARIANTS if cfg.controllers is None or v[1] in cfg.controllers]
     model = _model(cfg, True)
     loops = cfg.loops or 1
     rows = []
     for reference in TEST_SET:
         duration = cfg.duration or _loop_duration(reference, loops)
+        flight = dict(scenario="default", reference=reference, duration=duration)
         for label, name, options in variants:
-            rows.append(_row(_fly(cfg, model, controller=name, scenario="default", reference=reference,
-                                  duration=duration, options=options), variant=label))
+            result = _fly(cfg, model, log_subdir=label, controller=name, options=options, **flight)
+            rows.append(_row(result, variant=label))
+            if name != "static_ua":
+                continue
+            weights = time_mean_state_weights(result)
+            control = _fly(cfg, model, log_subdir=label + FIXED_SUFFIX, controller="static",
+                           options={"fixed_state_weights": weights}, **flight)
+            rows.append(_row(control, variant=label + FIXED_SUFFIX, fixed_state_weights=list(weights)))
     return rows
+
+
+def _beats(a: dict, b: dict) -> bool:
+    """Aggregated row ``a`` beats ``b``: fewer crashed seeds, or as many and a lower mean RMSE."""
+    return a["crashed"] < b["crashed"] or (a["crashed"] == b["crashed"]
+                                           and a["position_rmse_m"] < b["position_rmse_m"])
+
+
+def _cell(row: dict, static: dict | None) -> str:
+    text = f"{row['position_rmse_m']:.4f} ± {row['position_rmse_m_std']:.4f}"
+    if static is not None and static["position_rmse_m"] > 0:
+        text += f" ({100 * (row['position_rmse_m'] / static['position_rmse_m'] - 1):+.0f} %)"
+    if row["crashed"]:
+        text += f", crashed {row['crashed']}/{row['seeds']}"
+    return text
+
+
+def ua_ablation_table(rows: list[dict]) -> str:
+    """Aggregated ``run_ua_ablation`` rows as Table V: one line per trajectory, one column per variant
+    (position RMSE [m] mean ± std, change vs Static), then the win counts vs Static and vs the control."""
+    by_ref: dict[str, dict] = {}
+    for r in rows:
+        by_ref.setdefault(r["reference"], {})[r["variant"]] = r
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    lines = ["| trajectory | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
+    for reference, cells in by_ref.items():
+        static = cells.get("static")
+        texts = [_cell(cells[v], None if v == "static" else static) if v in cells else "" for v in variants]
+        lines.append(f"| {reference} | " + " | ".join(texts) + " |")
+    wins = []
+    for v in variants:
+        # every variant vs Static; a UA variant also vs its own fixed-weights control
+        others = [o for o in ("static", v + FIXED_SUFFIX) if o != v and o in variants]
+        counts = [f"{sum(_beats(c[v], c[o]) for c in by_ref.values() if v in c and o in c)}/{len(by_ref)} "
+                  f"vs {o}" for o in others]
+        wins.append(", ".join(counts))
+    lines.append("| **beats** | " + " | ".join(wins) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def _per_loop_rmse(result: FlightResult, period: float, ramp: float, loops: int) -> list[float]:
@@ -213,6 +282,8 @@ EXPERIMENTS = {
     "loops": run_loops, "mass_growth": run_mass_growth, "hyperparams": run_hyperparams,
 }
 EXPERIMENT_NAMES = tuple(EXPERIMENTS)
+# Extra markdown of an experiment's aggregated rows, after its mean ± std table.
+SUMMARIES = {"ua_ablation": ua_ablation_table}
 
 
 def _fmt(value) -> str:
@@ -299,8 +370,9 @@ def run_experiment(name: str, cfg: ExperimentConfig) -> tuple[list[dict], Path]:
     rows = aggregate_seeds(per_seed)
     wall = time.perf_counter() - t0
     md = out / f"{name}.md"
+    summary = f"\n{SUMMARIES[name](rows)}" if name in SUMMARIES else ""
     md.write_text(f"# {name}\n\n{EXPERIMENTS[name].__doc__ or ''}\nconfig: `{dataclasses.asdict(cfg)}`, "
-                  f"wall time {wall:.0f} s\n\n{markdown_mean_std(rows)}")
+                  f"wall time {wall:.0f} s\n\n{markdown_mean_std(rows)}{summary}")
     (out / f"{name}.json").write_text(json.dumps({"experiment": name, "config": dataclasses.asdict(cfg),
                                                   "wall_s": wall, "rows": rows, "per_seed": per_seed},
                                                  indent=1))
