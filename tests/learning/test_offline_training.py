@@ -136,3 +136,26 @@ def test_nominal_model_has_near_zero_one_step_error_on_synthetic_data(flights):
 
     errors = one_step_errors(Nominal(), flights, DT)
     assert errors["v_rmse"] < 1e-12 and errors["w_rmse"] < 1e-12 and errors["attitude_rmse_deg"] < 1e-10
+
+
+def test_heading_frame_model_trains_and_is_yaw_invariant(split):
+    """``frame="heading"``: the training inputs lose the quaternion's z (floored std), the loss falls
+    like the world model's, and the one-step errors of flights rotated about world z are the same."""
+    import dataclasses
+
+    from almpc.models.heading import rotate_states
+
+    train_f, val_f = split
+    result = train(train_f, val_f, TrainConfig(epochs=15, batch_size=256, patience=0, frame="heading",
+                                               rollout_steps=3), dt=DT, vehicle="paper250")
+    model = result.model
+    assert model.frame == "heading"
+    assert model.input_std[6] == pytest.approx(datasets.INPUT_STD_FLOOR, rel=1e-6)  # tilt q_z is 0 (float32)
+    assert result.metrics["best_val_loss"] < result.history[0]["val_loss"] / 5.0
+    cs = np.array([np.cos(0.7), np.sin(0.7)])  # 80 deg of yaw
+    rotated = [dataclasses.replace(f, x=rotate_states(f.x, cs)) for f in val_f]
+    same, turned = one_step_errors(model, val_f, DT), one_step_errors(model, rotated, DT)
+    for key in ("v_rmse", "w_rmse"):
+        assert abs(same[key] - turned[key]) < 1e-9 * same[key], (key, same[key], turned[key])
+    with pytest.raises(ValueError, match="frame"):
+        TrainConfig(kind="continuous", frame="heading")

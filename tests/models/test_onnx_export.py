@@ -28,12 +28,13 @@ def states(rng, n):
     return x, rng.uniform(0.2, 1.0, (n, 4))
 
 
+@pytest.mark.parametrize("frame", ["world", "heading"])
 @pytest.mark.parametrize("position_update", ["euler", "trapezoid"])
 @pytest.mark.parametrize("residual", [True, False])
-def test_discrete_onnx_matches_numpy(tmp_path, residual, position_update):
+def test_discrete_onnx_matches_numpy(tmp_path, residual, position_update, frame):
     rng = np.random.default_rng(0)
     model = random_discrete_mlp(rng, (64, 32, 32), dt=0.02, residual=residual)
-    model = dataclasses.replace(model, position_update=position_update)
+    model = dataclasses.replace(model, position_update=position_update, frame=frame)
     path = export_onnx(model, tmp_path / "m.onnx")
     onnx.checker.check_model(onnx.load(str(path)), full_check=True)
     x, u = states(rng, 25)  # the batch of the UT's sigma points; the batch axis is dynamic

@@ -166,10 +166,11 @@ def test_compiled_ut_of_the_network_equals_the_numpy_reference(alpha, rtol, mean
 
     rng = np.random.default_rng(21)
     ut = UnscentedTransform(alpha=alpha)
-    for residual, position_update in ((True, "euler"), (False, "euler"), (True, "trapezoid"),
-                                      (False, "trapezoid")):
+    for residual, position_update, frame in ((True, "euler", "world"), (False, "euler", "world"),
+                                             (True, "trapezoid", "world"), (False, "trapezoid", "world"),
+                                             (True, "trapezoid", "heading"), (False, "euler", "heading")):
         model = random_discrete_mlp(rng, hidden_sizes=(16, 8, 8), dt=0.05, residual=residual, last_scale=0.1)
-        model = dataclasses.replace(model, position_update=position_update)
+        model = dataclasses.replace(model, position_update=position_update, frame=frame)
         fast = FastModelUT(model, ut)
         W, b = model.last_layer
         W = W + 0.01 * rng.standard_normal(W.shape)

@@ -15,6 +15,7 @@ import sys
 # = almpc.models.mlp.POSITION_UPDATES (tested); spelled out so that the CLI's parser stays free of
 # the model package's casadi import.
 POSITION_UPDATES = ("euler", "trapezoid")
+FRAMES = ("world", "heading")  # = almpc.models.heading.FRAMES (tested)
 
 
 def _hidden(text: str) -> tuple[int, ...]:
@@ -43,6 +44,9 @@ def register(sub) -> None:
                    help="discrete model: integrate position by explicit Euler p + dt v (the paper's) or "
                         "the trapezoid rule p + dt (v + v')/2; position is not in the loss, so only the "
                         "saved model's header changes")
+    p.add_argument("--frame", choices=FRAMES, default="world",
+                   help="discrete model: the network sees the world-frame state (the paper's) or the state "
+                        "in its heading frame (exactly yaw-equivariant: valid at headings the data lack)")
     p.add_argument("--dt", type=float, default=None,
                    help="model step [s] (an integer multiple of the data's period; default: the data's)")
     p.add_argument("--seed", type=int, default=0)
@@ -89,7 +93,8 @@ def run(args) -> int:
                          rollout_steps=args.rollout_steps,
                          rollout_weight=args.rollout_weight, patience=args.patience,
                          checkpoint_every=args.checkpoint_every, seed=args.seed, dtype=args.dtype,
-                         acc_cutoff_hz=args.acc_cutoff, loss=args.loss, loss_scale=args.loss_scale)
+                         acc_cutoff_hz=args.acc_cutoff, loss=args.loss, loss_scale=args.loss_scale,
+                         frame=args.frame)
     if args.threads < 1:
         raise ValueError(f"--threads: expected >= 1, got {args.threads}")
     if args.kind == "continuous" and args.position_update != "euler":

@@ -31,6 +31,8 @@ import torch
 
 from almpc.data.flightlog import FlightLog
 from almpc.io import atomic_path
+from almpc.models import heading
+from almpc.models.heading import FRAMES
 from almpc.models.mlp import NY, network_input
 from almpc.models.torch_mlp import TorchContinuousMLP, TorchDiscreteMLP
 from almpc.systems.state import Q
@@ -66,6 +68,9 @@ class TrainConfig:
             labels, e.g. motion-capture glitches). The rollout loss stays a mean square.
         loss_scale: the robust losses' scale ``c`` in normalised units (> 0): errors below ``c``
             are penalised like the MSE, larger ones linearly (huber) or logarithmically (cauchy).
+        frame: discrete model's input frame, "world" (the paper's) or "heading" (each transition
+            expressed in the heading frame of its first state: a yaw-equivariant model, see
+            :mod:`almpc.models.heading`).
     """
 
     kind: str = "discrete"
@@ -87,6 +92,7 @@ class TrainConfig:
     weight_decay: float = 0.0
     loss: str = "mse"
     loss_scale: float = 1.0
+    frame: str = "world"
 
     def __post_init__(self):
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
@@ -113,6 +119,9 @@ class TrainConfig:
             ("loss", self.loss in LOSSES, f"one of {LOSSES}", self.loss),
             ("loss_scale", math.isfinite(self.loss_scale) and self.loss_scale > 0,
              "a finite scale > 0 (normalised output units)", self.loss_scale),
+            ("frame", self.frame in FRAMES, f"one of {FRAMES}", self.frame),
+            ("frame", self.kind == "discrete" or self.frame == "world",
+             "'world' for the continuous baseline", self.frame),
         ]
         n_out = NY if self.kind == "discrete" else 6
         if self.output_weights is not None:
@@ -151,9 +160,25 @@ class _Tensors:
 
 def _discrete_arrays(flights, dt: float, config: TrainConfig):
     X, U = datasets.transition_windows(flights, dt, config.window_steps)
-    z = network_input(X[:, 0], U[:, 0])
-    o = datasets.discrete_targets(X[:, 0], X[:, 1], config.residual)
+    X0, X1 = X[:, 0], X[:, 1]
+    if config.frame == "heading":  # both states in the heading frame of the first (the rollout
+        X0, cs = heading.to_heading_frame(X0)  # windows X stay in the world frame: the torch
+        X1 = heading.to_heading_frame(X1, cs)[0]  # step changes frames itself)
+    z = network_input(X0, U[:, 0])
+    o = datasets.discrete_targets(X0, X1, config.residual)
     return z, o, X, U
+
+
+def _rollout_state_scale(arrays, norm: datasets.Normalization, frame: str) -> np.ndarray:
+    """Per-component scale ``(10,)`` of the rollout loss on the world-frame ``[v, q, w]``: their std.
+
+    For a world-frame model that is its input std; a heading-frame model's inputs differ (its
+    quaternion's ``z`` is identically 0), so the world-frame states' std is taken from the windows.
+    """
+    _, _, X, U = arrays
+    if X is None or frame == "world":
+        return norm.input_std[:10]
+    return np.maximum(network_input(X[:, 0], U[:, 0])[:, :10].std(0), datasets.INPUT_STD_FLOOR)
 
 
 def _arrays(flights, dt: float, config: TrainConfig):
@@ -177,7 +202,7 @@ def _new_net(config: TrainConfig, dt: float, vehicle: str, input_kind: str, norm
     dtype = _DTYPES[config.dtype]
     if config.kind == "discrete":
         net = TorchDiscreteMLP(config.hidden_sizes, dt=dt, residual=config.residual,
-                               input_kind=input_kind, vehicle=vehicle, dtype=dtype)
+                               input_kind=input_kind, vehicle=vehicle, frame=config.frame, dtype=dtype)
     else:
         net = TorchContinuousMLP(config.hidden_sizes, dt=dt, input_kind=input_kind, vehicle=vehicle,
                                  dtype=dtype)
@@ -259,6 +284,8 @@ def _config_signature(config: TrainConfig) -> dict:
     if d["loss"] == "mse":  # checkpoints written before the loss option existed still resume
         d.pop("loss")
         d.pop("loss_scale")
+    if d["frame"] == "world":  # the same for the frame option
+        d.pop("frame")
     d["hidden_sizes"] = list(d["hidden_sizes"])
     if d["output_weights"] is not None:
         d["output_weights"] = list(d["output_weights"])
@@ -299,7 +326,7 @@ def train(train_flights: list[FlightLog], val_flights: list[FlightLog], config: 
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     n_out = data.y.shape[1]
     weights = torch.as_tensor(config.output_weights or [1.0] * n_out, dtype=dtype)
-    state_scale = torch.as_tensor(norm.input_std[:10], dtype=dtype)
+    state_scale = torch.as_tensor(_rollout_state_scale(train_arrays, norm, config.frame), dtype=dtype)
     state = {"epoch": 0, "best_val": math.inf, "best_epoch": 0, "bad_epochs": 0, "history": [],
              "best_state": copy.deepcopy(net.state_dict()), "train_time_s": 0.0}
     checkpoint_path = Path(checkpoint_path) if checkpoint_path else None

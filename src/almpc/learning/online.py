@@ -20,6 +20,8 @@ direction (what the forward error sees) is penalised, not the raw norm. ``y = W 
 linear in ``(W, b)``, so with the targets fixed at observation time the loss ``||y* - y||^2``
 is a linear least-squares problem: its zero is a zero forward error, SGD on it is the paper's
 update with a scale-free gradient, and recursive least squares solves it exactly.
+For a heading-frame model (``frame="heading"``) both states are first expressed in the heading
+frame of ``x_{t-1}``, where the network's output lives (rotations preserve the forward error).
 Position is not in this loss (as in offline training): with ``position_update="trapezoid"`` the
 predicted position depends on the last layer through ``v'``; the loss's zero (``v' = v_t``)
 leaves only the integration rule's own position error, which the layer is not asked to absorb by
@@ -79,8 +81,9 @@ def normalised_target(model: DiscreteTimeMLP, x_prev, x_now, y_pred=None) -> np.
     ``y_pred (..., 10)``, the current normalised prediction, picks the point of the quaternion
     target's ray nearest to it (see module doc); without it the target quaternion is unit.
     """
-    x_prev = np.asarray(x_prev, float)
-    x_now = np.asarray(x_now, float)
+    # a heading-frame model's output lives in the heading frame of x_prev: express x_now there
+    x_now = model.to_network_frame(x_now, reference=x_prev)
+    x_prev = model.to_network_frame(x_prev)
     base = _residual_base(model, x_prev)
     q_ref = x_prev[..., Q] if not model.residual else base[..., 3:7]
     q_now = x_now[..., Q]
@@ -280,7 +283,9 @@ class SGDLastLayer:
         self._phi[slot] = phi
         if self.compiled:
             m = self.model
-            self._target[slot] = _target_compiled(x_prev, x_now, y, m.output_mean, m.output_std, m.residual)
+            self._target[slot] = _target_compiled(m.to_network_frame(x_prev),
+                                                  m.to_network_frame(x_now, reference=x_prev), y,
+                                                  m.output_mean, m.output_std, m.residual)
             self._count += 1
             W0, b0 = m.last_layer
             _sgd_step_compiled(self._W, self._b, self._phi, self._target, self.num_buffered, self.lr,

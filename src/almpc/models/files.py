@@ -10,6 +10,7 @@ Header fields: ``format`` ("almpc-model"), ``schema_version``, ``kind`` ("discre
 ``continuous``), ``architecture`` (``hidden_sizes``, ``activation`` "elu", ``residual``,
 ``n_in``, ``n_out``), ``dt`` [s], ``vehicle``, ``input_kind`` ("thrust" | "pwm"),
 ``position_update`` (discrete only: "euler" | "trapezoid"; absent in older files = "euler"),
+``frame`` (discrete only: "world" | "heading", :mod:`almpc.models.heading`; absent = "world"),
 ``arrays_sha256`` (hash of the arrays, to detect corruption), ``provenance`` (free-form:
 data path and content hash, command line, seed, package versions, git commit, date, training
 metrics; see :func:`almpc.learning.offline.provenance`).
@@ -85,7 +86,7 @@ def make_header(model, provenance: dict | None = None) -> dict:
         "dt": float(model.dt),
         "vehicle": model.vehicle,
         "input_kind": model.input_kind,
-        **({"position_update": model.position_update} if kind == "discrete" else {}),
+        **({"position_update": model.position_update, "frame": model.frame} if kind == "discrete" else {}),
         "arrays_sha256": arrays_digest(model_arrays(model)),
         "provenance": provenance or {},
     }
@@ -143,7 +144,8 @@ def model_from_contents(header: dict, arrays: dict[str, np.ndarray], source: str
                   input_kind=header["input_kind"], vehicle=header["vehicle"])
     if kind == "discrete":
         return DiscreteTimeMLP(**common, residual=bool(header["architecture"]["residual"]),
-                               position_update=header.get("position_update", "euler"))
+                               position_update=header.get("position_update", "euler"),
+                               frame=header.get("frame", "world"))
     return ContinuousTimeMLP(**common)
 
 

@@ -15,6 +15,11 @@ One step, for ``x = [p, v, q, w]`` (13) and ``u`` (4, thrusts [N] or PWM, see ``
     p'  = p + dt * v                               position_update "euler" (the paper's; default)
     p'  = p + dt * (v + v') / 2                    position_update "trapezoid" (v' the predicted velocity)
 
+``frame = "heading"`` (beyond the paper; :mod:`almpc.models.heading`) wraps this step in the
+state's heading frame, ``x' = T_t^{-1} h(T_t x, u)``: the network then sees the velocity in the
+frame that yaws with the vehicle and the tilt quaternion (its ``z`` input is identically 0), and
+the model is exactly equivariant to yaw. ``frame = "world"`` (default) is the paper's.
+
 Position is not a network input and not in the training loss; the update only decides how the
 predicted velocities are integrated. Explicit Euler at the paper250 model's 50 ms step makes
 every multi-step position prediction lag by about ``dt/2 * (v_k - v_0)`` (docs/models.md).
@@ -29,6 +34,8 @@ import dataclasses
 import numpy as np
 
 from almpc.systems.state import P, Q, V, W
+
+from .heading import check_frame, from_heading_frame, to_heading_frame
 
 NZ = 14  # network input  [v, q, w, u]
 NY = 10  # network output [v, q, w]
@@ -116,6 +123,8 @@ class DiscreteTimeMLP:
         dt: model step [s]. residual: output is an increment of ``[v, q, w]``.
         input_kind: "thrust" or "pwm". vehicle: vehicle name the model was trained for.
         position_update: "euler" (``p + dt v``, the paper's) or "trapezoid" (``p + dt (v + v')/2``).
+        frame: "world" (the network sees the world-frame state, the paper's) or "heading" (the state
+            in its own heading frame: exactly yaw-equivariant, see the module doc).
     """
 
     weights: tuple
@@ -129,9 +138,11 @@ class DiscreteTimeMLP:
     input_kind: str = "thrust"
     vehicle: str = ""
     position_update: str = "euler"
+    frame: str = "world"
 
     def __post_init__(self):
         validate_network_fields(self, NY)
+        check_frame(self.frame)
         if self.position_update not in POSITION_UPDATES:
             raise ValueError(f"position_update: expected one of {POSITION_UPDATES}, "
                              f"got {self.position_update!r}")
@@ -155,15 +166,31 @@ class DiscreteTimeMLP:
                                    biases=self.biases[:-1] + (np.asarray(b_last, float),))
 
     # --- forward pass -------------------------------------------------------------------------
+    def to_network_frame(self, x, reference=None) -> np.ndarray:
+        """States ``x (..., 13)`` in the frame the network works in: unchanged ("world"), or in the
+        heading frame of ``reference (..., 13)`` (default: of ``x`` itself) ("heading")."""
+        x = np.asarray(x, float)
+        if self.frame == "world":
+            return x
+        cs = None if reference is None else to_heading_frame(reference)[1]
+        return to_heading_frame(x, cs)[0]
+
     def features(self, x, u) -> np.ndarray:
         """Last hidden activations ``phi (..., H)``."""
-        h = (network_input(x, u) - self.input_mean) / self.input_std
+        h = (network_input(self.to_network_frame(x), u) - self.input_mean) / self.input_std
         for w, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
             h = elu(h @ w.T + b)
         return h
 
     def output_from_features(self, x, phi, W_last=None, b_last=None) -> np.ndarray:
         """Next state ``(..., 13)`` from features; optional last layer overrides the stored one."""
+        if self.frame == "heading":
+            x_h, cs = to_heading_frame(x)
+            return from_heading_frame(self.network_frame_output(x_h, phi, W_last, b_last), cs)
+        return self.network_frame_output(x, phi, W_last, b_last)
+
+    def network_frame_output(self, x, phi, W_last=None, b_last=None) -> np.ndarray:
+        """The next state of ``x (..., 13)`` given in the network's frame, in that frame."""
         W_last = self.weights[-1] if W_last is None else W_last
         b_last = self.biases[-1] if b_last is None else b_last
         o = (phi @ np.asarray(W_last).T + b_last) * self.output_std + self.output_mean

@@ -30,8 +30,29 @@ def features(model: DiscreteTimeMLP, x, u):
     return h
 
 
+def rotate_states(x, c, s):
+    """``x (13)`` rotated by the yaw of the twist ``[c, 0, 0, s]`` (as ``heading.rotate_states``)."""
+    cc, ss = c * c - s * s, 2 * c * s
+
+    def planar(a):
+        return ca.vertcat(cc * a[0] - ss * a[1], ss * a[0] + cc * a[1], a[2])
+
+    qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+    q = ca.vertcat(c * qw - s * qz, c * qx - s * qy, c * qy + s * qx, c * qz + s * qw)
+    return ca.vertcat(planar(x[P]), planar(x[V]), q, x[W])
+
+
 def step(model: DiscreteTimeMLP, x, u, W_last=None, b_last=None):
     """Symbolic ``h(x, u)``; ``W_last (10, H)`` / ``b_last (10,)`` may be symbols."""
+    if model.frame == "heading":  # x' = T_t^{-1} h(T_t x, u), t the twist of x about world z
+        n = ca.sqrt(x[6] ** 2 + x[9] ** 2)
+        c, s = x[6] / n, x[9] / n
+        return rotate_states(network_frame_step(model, rotate_states(x, c, -s), u, W_last, b_last), c, s)
+    return network_frame_step(model, x, u, W_last, b_last)
+
+
+def network_frame_step(model: DiscreteTimeMLP, x, u, W_last=None, b_last=None):
+    """The step of a state given in the network's frame (the world frame's step)."""
     W_last = ca.DM(model.weights[-1]) if W_last is None else W_last
     b_last = ca.DM(model.biases[-1]) if b_last is None else b_last
     phi = features(model, x, u)

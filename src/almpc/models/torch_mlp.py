@@ -18,6 +18,7 @@ from torch import nn
 from almpc.systems.state import P, Q, V, W
 
 from .continuous import NA, ContinuousTimeMLP
+from .heading import check_frame
 from .mlp import NY, NZ, POSITION_UPDATES, DiscreteTimeMLP, next_position
 
 
@@ -29,6 +30,26 @@ def network_input(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 
 def canonical_quaternion(q: torch.Tensor) -> torch.Tensor:
     return torch.where(q[..., :1] < 0, -q, q)
+
+
+def heading_twist(q: torch.Tensor) -> torch.Tensor:
+    """``(c, s) (..., 2)``: the twist of ``q (..., 4)`` about world z (as ``heading.heading_twist``)."""
+    cs = q[..., [0, 3]]
+    return cs / torch.linalg.vector_norm(cs, dim=-1, keepdim=True)
+
+
+def rotate_states(x: torch.Tensor, cs: torch.Tensor) -> torch.Tensor:
+    """``x (..., 13)`` rotated by the yaw of the twist ``cs (..., 2)`` (as ``heading.rotate_states``)."""
+    c, s = cs[..., 0:1], cs[..., 1:2]
+    cc, ss = c * c - s * s, 2.0 * c * s
+
+    def planar(a):  # rotate the x-y part of a 3-vector block
+        ax, ay = a[..., 0:1], a[..., 1:2]
+        return torch.cat([cc * ax - ss * ay, ss * ax + cc * ay, a[..., 2:3]], dim=-1)
+
+    qw, qx, qy, qz = (x[..., k:k + 1] for k in range(6, 10))
+    q = torch.cat([c * qw - s * qz, c * qx - s * qy, c * qy + s * qx, c * qz + s * qw], dim=-1)
+    return torch.cat([planar(x[..., P]), planar(x[..., V]), q, x[..., W]], dim=-1)
 
 
 class _NormalizedMLP(nn.Module):
@@ -97,8 +118,9 @@ class TorchDiscreteMLP(_NormalizedMLP):
 
     def __init__(self, hidden_sizes=(64, 32, 32), *, dt: float, residual: bool = True,
                  input_kind: str = "thrust", vehicle: str = "", position_update: str = "euler",
-                 dtype=torch.float32):
+                 frame: str = "world", dtype=torch.float32):
         super().__init__(hidden_sizes, NY, dtype)
+        self.frame = check_frame(frame)
         if not dt > 0:
             raise ValueError(f"dt: expected > 0 s, got {dt}")
         if position_update not in POSITION_UPDATES:
@@ -116,6 +138,14 @@ class TorchDiscreteMLP(_NormalizedMLP):
         return torch.cat([x[..., V], canonical_quaternion(x[..., Q]), x[..., W]], dim=-1)
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        if self.frame == "heading":
+            cs = heading_twist(x[..., Q])
+            x_h = rotate_states(x, cs * torch.tensor([1.0, -1.0], dtype=cs.dtype))
+            return rotate_states(self.network_frame_step(x_h, u), cs)
+        return self.network_frame_step(x, u)
+
+    def network_frame_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The step of a state given in the network's frame (the world frame's step)."""
         o = self.output(x, u) + self.base_output(x)
         q_next = o[..., 3:7] / torch.linalg.vector_norm(o[..., 3:7], dim=-1, keepdim=True)
         p_next = next_position(x[..., P], x[..., V], o[..., 0:3], self.dt, self.position_update)
@@ -127,14 +157,15 @@ class TorchDiscreteMLP(_NormalizedMLP):
     @classmethod
     def from_numpy_model(cls, model: DiscreteTimeMLP, dtype=torch.float64) -> TorchDiscreteMLP:
         net = cls(model.hidden_sizes, dt=model.dt, residual=model.residual, input_kind=model.input_kind,
-                  vehicle=model.vehicle, position_update=model.position_update, dtype=dtype)
+                  vehicle=model.vehicle, position_update=model.position_update, frame=model.frame,
+                  dtype=dtype)
         net._load_numpy(model)
         return net
 
     def to_numpy_model(self) -> DiscreteTimeMLP:
         return DiscreteTimeMLP(**self._numpy_arrays(), dt=self.dt, residual=self.residual,
                                input_kind=self.input_kind, vehicle=self.vehicle,
-                               position_update=self.position_update)
+                               position_update=self.position_update, frame=self.frame)
 
 
 class TorchContinuousMLP(_NormalizedMLP):

@@ -22,6 +22,7 @@ from typing import Protocol, runtime_checkable
 import casadi as ca
 import numpy as np
 
+from almpc.models import heading
 from almpc.models import symbolic as mlp_symbolic
 from almpc.models.mlp import NY, DiscreteTimeMLP, next_position
 from almpc.systems import nominal
@@ -217,6 +218,11 @@ class LearnedDynamics:
 
     def linearize(self, X, U, params=None):
         W_last, b_last = self.check_last_layer(params)
+        if self.model.frame == "heading":  # x' = T_t^{-1} g(T_t x, u): almpc.models.heading
+            X_h, cs = heading.to_heading_frame(X)
+            Xn_h, A_h, B_h = self._linearize_network(X_h, U, W_last, b_last)
+            Xn = heading.from_heading_frame(Xn_h, cs)
+            return (Xn, *heading.heading_linearization(X, Xn, cs, A_h, B_h))
         return self._linearize_network(X, U, W_last, b_last)
 
     def _linearize_network(self, X, U, W_last, b_last):
