@@ -1,0 +1,101 @@
+"""Compiled (numba) heading-frame wrapper of the learned model's linearisation.
+
+The same mathematics as :func:`almpc.models.heading.to_heading_frame` and
+:func:`almpc.models.heading.heading_linearization` (tested equal to 1e-12), written as loops over
+the block structure of ``T_t^{-1} = blockdiag(R, R, L(t), I)``: ``R`` rotates only the x-y pair
+of a 3-vector and ``L(t)`` is the 4 x 4 left product with ``t = [c, 0, 0, s]``. The numpy version
+spends ~0.5 ms on 20 stages in small-array overhead; this one a few microseconds.
+
+    X_h, CS = to_heading_frame(X)                          # (M, 13), (M, 2)
+    X_next, A, B = from_heading_frame(X, X_next_h, CS, A_h, B_h)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+
+
+@nb.njit(**_JIT)
+def _rotate_rows(M, c, s, out):
+    """``out = T^{-1} M`` for ``M (13, n)`` and the twist ``[c, 0, 0, s]`` (``s -> -s``: ``T M``)."""
+    cc, ss = c * c - s * s, 2.0 * c * s
+    for j in range(M.shape[1]):
+        for k in (0, 3):
+            a, b = M[k, j], M[k + 1, j]
+            out[k, j] = cc * a - ss * b
+            out[k + 1, j] = ss * a + cc * b
+            out[k + 2, j] = M[k + 2, j]
+        qw, qx, qy, qz = M[6, j], M[7, j], M[8, j], M[9, j]
+        out[6, j] = c * qw - s * qz
+        out[7, j] = c * qx - s * qy
+        out[8, j] = c * qy + s * qx
+        out[9, j] = c * qz + s * qw
+        for k in range(10, 13):
+            out[k, j] = M[k, j]
+
+
+@nb.njit(**_JIT)
+def _rotate_columns(M, c, s, out):
+    """``out = M T`` for ``M (n, 13)``, ``T = (T^{-1})^T``: row ``i`` of the product is ``T^{-1} M[i]``."""
+    _rotate_rows(M.T, c, s, out.T)
+
+
+@nb.njit(**_JIT)
+def _yaw_generator(x, g):
+    """``G(x) (13,)`` of :func:`almpc.models.heading.yaw_generator`."""
+    g[:] = 0.0
+    for k in (0, 3):
+        g[k] = -x[k + 1]
+        g[k + 1] = x[k]
+    g[6], g[7], g[8], g[9] = -0.5 * x[9], -0.5 * x[8], 0.5 * x[7], 0.5 * x[6]
+
+
+@nb.njit(**_JIT)
+def to_heading_frame(X):
+    """``(X_h (M, 13), CS (M, 2))``: each state in its own heading frame, and its twist ``(c, s)``."""
+    M = X.shape[0]
+    CS = np.empty((M, 2))
+    X_h = np.empty_like(X)
+    for m in range(M):
+        n = math.sqrt(X[m, 6] ** 2 + X[m, 9] ** 2)
+        c, s = X[m, 6] / n, X[m, 9] / n
+        CS[m, 0], CS[m, 1] = c, s
+        _rotate_rows(X[m].reshape(13, 1), c, -s, X_h[m].reshape(13, 1))
+    return X_h, CS
+
+
+@nb.njit(**_JIT)
+def from_heading_frame(X, X_next_h, CS, A_h, B_h):
+    """World ``X_next (M, 13)``, ``A (M, 13, 13)``, ``B (M, 13, 4)`` from the heading-frame step.
+
+    ``A = A_w + (G(x') - A_w G(x)) dpsi/dx^T`` with ``A_w = T^{-1} A_h T`` (almpc.models.heading).
+    """
+    M = X.shape[0]
+    X_next = np.empty_like(X_next_h)
+    A = np.empty_like(A_h)
+    B = np.empty_like(B_h)
+    tmp = np.empty((13, 13))
+    g, gn = np.empty(13), np.empty(13)
+    for m in range(M):
+        c, s = CS[m, 0], CS[m, 1]
+        _rotate_rows(X_next_h[m].reshape(13, 1), c, s, X_next[m].reshape(13, 1))
+        _rotate_rows(A_h[m], c, s, tmp)
+        _rotate_columns(tmp, c, s, A[m])
+        _rotate_rows(B_h[m], c, s, B[m])
+        _yaw_generator(X[m], g)
+        _yaw_generator(X_next[m], gn)
+        qw, qz = X[m, 6], X[m, 9]
+        n2 = qw * qw + qz * qz
+        dw, dz = -2.0 * qz / n2, 2.0 * qw / n2  # d psi / d q_w, d psi / d q_z
+        for i in range(13):
+            acc = gn[i]
+            for k in range(13):
+                acc -= A[m, i, k] * g[k]
+            A[m, i, 6] += acc * dw
+            A[m, i, 9] += acc * dz
+    return X_next, A, B
