@@ -93,6 +93,28 @@ def test_learned_jacobian_matches_finite_differences_and_casadi(hidden, position
         np.testing.assert_allclose(B[m], Jb, atol=1e-12)
 
 
+@pytest.mark.parametrize("residual", [True, False])
+@pytest.mark.parametrize("position_update", ["euler", "trapezoid"])
+@pytest.mark.parametrize("hidden", [(64, 32, 32), (256, 128, 128, 64), (16,)])
+def test_compiled_learned_linearization_equals_the_numpy_reference(hidden, position_update, residual):
+    model = dataclasses.replace(random_mlp(hidden, seed=11), position_update=position_update,
+                                residual=residual)
+    dyn = LearnedDynamics(model)
+    assert dyn.compiled  # the default
+    rng = np.random.default_rng(12)
+    W, b = rng.normal(size=model.weights[-1].shape) * 0.3, rng.normal(size=10) * 0.1
+    for M in (20, 1):
+        X, U = random_points(rng, M=M)
+        X[: M // 2, 6] = -np.abs(X[: M // 2, 6]) - 0.1  # both quaternion hemispheres
+        got = dyn._linearize_network(X, U, W, b)
+        want = dyn._linearize_network_numpy(X, U, W, b)
+        for g, w in zip(got, want, strict=True):
+            assert g.shape == w.shape
+            np.testing.assert_allclose(g, w, rtol=0, atol=1e-12)  # BLAS summation order only
+    dyn.compiled = False  # the switch selects the numpy reference
+    np.testing.assert_array_equal(dyn.linearize(X, U, (W, b))[1], want[1])
+
+
 def test_learned_last_layer_override_is_used():
     model = random_mlp(seed=5)
     rng = np.random.default_rng(6)

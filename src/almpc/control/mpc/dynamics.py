@@ -29,6 +29,8 @@ from almpc.systems import nominal
 from almpc.systems.state import NU, NX, P, Q, V, W
 from almpc.systems.vehicles import GRAVITY, Vehicle
 
+from .learned_jacobians import CompiledLearnedJacobians
+
 
 def c_compiler() -> str | None:
     """The system C compiler (``$CC``, cc, gcc or clang), or None."""
@@ -177,10 +179,12 @@ class NominalDynamics:
 
 # --- the learned network -----------------------------------------------------------------------
 class LearnedDynamics:
-    """:class:`DiscreteTimeMLP` with all stages' Jacobians as stacked matrix products (numpy BLAS).
+    """:class:`DiscreteTimeMLP` with all stages' Jacobians as stacked matrix products (BLAS).
 
     The Jacobian of the 10 outputs is propagated backwards (reverse mode: 10 rows instead of 14
     columns) with all stages stacked, ``(M*10, width) @ W_k``: one GEMM per layer for all stages.
+    Computed by the compiled kernel of :mod:`.learned_jacobians` (``compiled = True``, default) or
+    the numpy reference :meth:`_linearize_network_numpy`.
     ``params = (W_last, b_last)`` or ``None`` (the model's own last layer).
     """
 
@@ -197,6 +201,11 @@ class LearnedDynamics:
         self._trapezoid = model.position_update == "trapezoid"
         self._AB_template[0:3, 3:6] = (0.5 if self._trapezoid else 1.0) * model.dt * np.eye(3)
         self._eye10 = np.eye(10)
+        # compiled linearisation (learned_jacobians, equal to the numpy reference to 1e-12, ~3x
+        # faster for 20 stages); set False for _linearize_network_numpy
+        self.compiled = True
+        self._compiled_jacobians = CompiledLearnedJacobians(self._layers, model.output_mean, model.output_std,
+                                                            model.dt, model.residual, self._trapezoid)
 
     def default_params(self):
         return self.model.last_layer
@@ -226,7 +235,14 @@ class LearnedDynamics:
         return self._linearize_network(X, U, W_last, b_last)
 
     def _linearize_network(self, X, U, W_last, b_last):
-        """``X_next, A, B`` of the network step in its own input frame (see :meth:`linearize`)."""
+        """``X_next (M,13), A (M,13,13), B (M,13,4)`` of the network step in its own input frame
+        (see :meth:`linearize`): compiled unless ``self.compiled`` is False."""
+        if self.compiled:
+            return self._compiled_jacobians(X, U, W_last, b_last)
+        return self._linearize_network_numpy(X, U, W_last, b_last)
+
+    def _linearize_network_numpy(self, X, U, W_last, b_last):
+        """The numpy reference of :meth:`_linearize_network` (batched GEMMs, reverse mode)."""
         mdl, M = self.model, X.shape[0]
         flipped = X[:, 6] < 0  # the network sees the canonical quaternion (q_w >= 0)
         any_flipped = bool(flipped.any())
