@@ -10,11 +10,14 @@ from almpc.data.preprocess import (
     NormalizationStats,
     butterworth_lowpass,
     filter_flight,
+    regular_runs,
     resample_flight,
     slerp,
     split_flights,
     split_segments,
+    subsample_stride,
     transitions,
+    window_rows,
     windows,
 )
 from almpc.geometry import quaternion as qt
@@ -171,3 +174,35 @@ def test_flightlog_extras_round_trip(tmp_path):
     np.testing.assert_array_equal(flights[0].x, a.x)
     with pytest.raises(ValueError, match="extras"):
         FlightLog(a.t, a.x, a.u, extras={"vbat": np.zeros(3)})
+
+
+def test_window_rows_order_phase_then_start():
+    rows = window_rows(3, 14, 2, step=3)   # 11 samples, windows spanning 6 rows: offsets 0..4
+    np.testing.assert_array_equal(rows, [[3, 6, 9], [6, 9, 12], [4, 7, 10], [7, 10, 13], [5, 8, 11]])
+    np.testing.assert_array_equal(window_rows(0, 7, 2, every=2), [[0, 1, 2], [2, 3, 4], [4, 5, 6]])
+    assert window_rows(0, 6, 2, step=3).shape == (0, 3)
+    with pytest.raises(ValueError, match="step"):
+        window_rows(0, 10, 1, step=0)
+
+
+def test_regular_runs_tolerance_segments_and_bad_stamps():
+    t = np.arange(40) * 0.01
+    t[10:] += 0.0049          # 1.49 dt: inside rel_tol 0.5, a break at 0.25
+    t[20:] += 0.01            # 2 dt
+    t[30] = np.nan            # a NaN stamp breaks both of its steps
+    f = FlightLog(t, np.zeros((40, 13)), np.zeros((40, 4)), meta={"segments": [[0, 15], [15, 40]]})
+    assert regular_runs(f, 0.01, 0.25) == [(0, 10), (10, 15), (15, 20), (20, 30), (31, 40)]
+    assert regular_runs(f, 0.01, 0.5) == [(0, 15), (15, 20), (20, 30), (31, 40)]
+    clean = FlightLog(np.where(np.isnan(t), t[29] + 0.01, t), f.x, f.u)
+    assert regular_runs(clean, None, 0.25) == [(0, 10), (10, 20), (20, 40)]   # at the median step
+    assert regular_runs(f, None, 0.25) == []   # NaN median step: nothing is regular
+    assert regular_runs(f.slice(0, 1)) == []
+    with pytest.raises(ValueError, match="rel_tol"):
+        regular_runs(f, 0.01, -0.1)
+
+
+def test_subsample_stride_needs_an_integer_ratio():
+    f = _named("s", n=10)
+    assert subsample_stride(f, 0.05) == 5 and subsample_stride(f, 0.01) == 1
+    with pytest.raises(ValueError, match="integer multiple"):
+        subsample_stride(f, 0.015)

@@ -7,6 +7,7 @@ from almpc.data.flightlog import FlightLog
 from almpc.learning import datasets
 from almpc.learning.synthetic import synthetic_flights
 from almpc.models.factory import random_discrete_mlp
+from almpc.models.mlp import network_input
 from almpc.systems.vehicles import PAPER_QUADROTOR
 
 
@@ -115,3 +116,76 @@ def test_normalization_floors_constant_columns():
     stats = datasets.normalization(z, np.zeros((10, 10)))
     assert np.all(stats.input_std == datasets.INPUT_STD_FLOOR)
     assert np.all(stats.output_std == datasets.OUTPUT_STD_FLOOR)
+
+
+# --- regression: the training arrays of the shipped models (before windowing moved to preprocess) ---
+def _reference_windows(flights, dt, steps, tol=0.25):
+    """The former ``transition_windows`` (own gap scan and phase loop), kept as the reference."""
+    xs, us = [], []
+    for f in flights:
+        step = np.diff(f.t)
+        breaks = np.flatnonzero(np.abs(step - f.dt) > tol * f.dt) + 1
+        edges = np.concatenate([[0], breaks, [f.t.size]])
+        stride = int(round(dt / f.dt))
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
+            if b - a < 2:
+                continue
+            for phase in range(stride):
+                x, u = f.x[a + phase:b:stride], f.u[a + phase:b:stride]
+                n = x.shape[0] - steps
+                if n >= 1:
+                    idx = np.arange(n)[:, None] + np.arange(steps + 1)[None, :]
+                    xs.append(x[idx])
+                    us.append(u[idx[:, :steps]])
+    return np.concatenate(xs), np.concatenate(us)
+
+
+def _gapped_flights():
+    """Runs [0, 30), [30, 60), [61, 100), [100, 120) and [0, 20), [20, 60): every kind of break."""
+    a = flight(T=120, name="a", rng=np.random.default_rng(3))
+    t = a.t.copy()
+    t[30:] += 0.5      # a long gap
+    t[60:] += 0.01     # 59 -> 60 and 60 -> 61 are 2 dt: sample 60 stands alone
+    t[61:] += 0.01
+    t[80:] += 0.002    # 1.2 dt: timestamp jitter inside GAP_TOL, no break
+    t[100:] += 0.003   # 1.3 dt: a break
+    b = flight(T=60, name="b", rng=np.random.default_rng(4))
+    tb = b.t.copy()
+    tb[20:] -= 0.01    # a duplicate time stamp (zero step): a break
+    return [FlightLog(t, a.x, a.u, meta={"name": "a"}), FlightLog(tb, b.x, b.u, meta={"name": "b"})]
+
+
+@pytest.mark.parametrize(("dt", "steps", "count"), [(0.01, 1, 29 + 29 + 38 + 19 + 19 + 39),
+                                                    (0.01, 5, 25 + 25 + 34 + 15 + 15 + 35),
+                                                    (0.05, 3, 15 + 15 + 24 + 5 + 5 + 25)])
+def test_windows_on_gapped_flights_match_the_former_implementation(dt, steps, count):
+    flights = _gapped_flights()
+    X, U = datasets.transition_windows(flights, dt, steps)
+    X_ref, U_ref = _reference_windows(flights, dt, steps)
+    assert X.shape == (count, steps + 1, 13) and U.shape == (count, steps, 4)
+    np.testing.assert_array_equal(X, X_ref)  # bit-identical, in the same order
+    np.testing.assert_array_equal(U, U_ref)
+    if dt == 0.05:  # phase 0 of run [0, 30) has 3 windows (starts 0, 5, 10); then phase 1: rows 1, 6, 11, 16
+        np.testing.assert_array_equal(X[3], flights[0].x[[1, 6, 11, 16]])
+        np.testing.assert_array_equal(U[3], flights[0].u[[1, 6, 11]])
+
+
+def test_acceleration_samples_use_the_same_runs():
+    flights = _gapped_flights()
+    z, acc = datasets.acceleration_samples(flights, cutoff_hz=10.0)
+    assert z.shape == (30 + 30 + 39 + 20 + 20 + 40, 14) and acc.shape == (z.shape[0], 6)
+    np.testing.assert_array_equal(z[30:60], network_input(flights[0].x[30:60], flights[0].u[30:60]))
+
+
+def test_normalization_is_the_floored_population_std_bit_for_bit():
+    rng = np.random.default_rng(5)
+    z = np.column_stack([rng.normal(2.0, 3.0, (200, 13)), np.full(200, 0.5)])
+    o = rng.normal(0.0, 1e-3, (200, 10))
+    stats = datasets.normalization(z, o)
+    np.testing.assert_array_equal(stats.input_mean, z.mean(0))
+    np.testing.assert_array_equal(stats.input_std, np.maximum(z.std(0), datasets.INPUT_STD_FLOOR))
+    np.testing.assert_array_equal(stats.output_std, np.maximum(o.std(0), datasets.OUTPUT_STD_FLOOR))
+    assert stats.input_std[13] == datasets.INPUT_STD_FLOOR and stats.input_std.flags.writeable
+    z[3, 2] = np.nan
+    with pytest.raises(ValueError, match="network inputs: expected finite"):
+        datasets.normalization(z, o)

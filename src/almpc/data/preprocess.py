@@ -4,6 +4,15 @@ Segments: a FlightLog may carry ``meta["segments"] = [[start, stop], ...]`` row 
 them there when they dropped rows). Every function here works segment by segment and never filters,
 interpolates or pairs samples across a segment boundary or across a time gap larger than
 ``max_gap_factor`` nominal steps.
+
+This module owns time-gap segmentation (:func:`segment_ranges`, :func:`regular_runs`), k-step
+windows (:func:`window_rows`), stride subsampling (:func:`subsample_stride`) and mean/std
+normalisation with a floor (:class:`NormalizationStats`); the training arrays of
+:mod:`almpc.learning.datasets` are thin uses of them. What differs between the two on purpose is
+parameters, not code: training takes windows at a model step that is an integer multiple of the
+sample period, on every phase of the subsampled samples, and tolerates 25 % timestamp jitter around
+the median step; :func:`transitions`/:func:`windows` pair consecutive samples at a given ``dt`` within
+5 % (resample with :func:`resample_flight`, which interpolates, for any other model step).
 """
 
 from __future__ import annotations
@@ -250,8 +259,19 @@ def _allocate(n: int, fractions: np.ndarray) -> list[int]:
 
 
 # --- training pairs -------------------------------------------------------------------------------
-def _regular_runs(flight: FlightLog, dt: float, rel_tol: float) -> list[tuple[int, int]]:
-    """Row ranges inside segments where every step equals ``dt`` within ``rel_tol``."""
+def regular_runs(flight: FlightLog, dt: float | None = None, rel_tol: float = 0.05) -> list[tuple[int, int]]:
+    """Row ranges ``[start, stop)`` (>= 2 samples) inside segments where every step is ``dt`` [s].
+
+    A step ``d`` is regular when ``|d - dt| <= rel_tol * dt``; any other step (a gap, a dropped
+    sample, a duplicate or a NaN time stamp) ends a run. ``dt`` defaults to the flight's median step
+    (NaN, so no run at all, when a time stamp is NaN: pass ``dt`` then).
+    Runs never cross a ``meta["segments"]`` boundary (see :func:`segment_ranges`).
+    """
+    if not rel_tol >= 0:
+        raise ValueError(f"rel_tol: expected >= 0, got {rel_tol}")
+    if flight.t.size < 2:
+        return []
+    dt = flight.dt if dt is None else dt
     runs = []
     for a, b in segment_ranges(flight):
         d = np.diff(flight.t[a:b])
@@ -260,6 +280,35 @@ def _regular_runs(flight: FlightLog, dt: float, rel_tol: float) -> list[tuple[in
         for s, e in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
             runs.append((a + int(s), a + int(e) + 1))  # e steps -> e + 1 samples
     return runs
+
+
+def subsample_stride(flight: FlightLog, dt: float) -> int:
+    """Integer ratio of the model step ``dt`` [s] to the flight's (median) sample period (ValueError if none).
+
+    Subsampling keeps logged samples as they are (no interpolation, unlike :func:`resample_flight`).
+    """
+    ratio = dt / flight.dt
+    stride = int(round(ratio))
+    if stride < 1 or abs(ratio - stride) > 1e-3 * ratio:
+        raise ValueError(f"dt: model step {dt} s is not an integer multiple of flight {flight.name!r}'s "
+                         f"sample period {flight.dt:.6g} s")
+    return stride
+
+
+def window_rows(start: int, stop: int, steps: int, *, step: int = 1, every: int = 1) -> np.ndarray:
+    """Row indices ``(M, steps + 1)`` of all windows of ``steps`` transitions inside ``[start, stop)``.
+
+    Each transition spans ``step`` samples (a model step of ``step`` sample periods); windows start
+    at ``start, start + every, ...``. Rows are ordered by phase (offset from ``start`` modulo
+    ``step``), then by start, so that ``step > 1`` lists the windows of each subsampled sequence in
+    turn. ``M`` may be 0.
+    """
+    for name, value in (("steps", steps), ("step", step), ("every", every)):
+        if int(value) != value or value < 1:
+            raise ValueError(f"{name}: expected a positive integer, got {value}")
+    offsets = np.arange(0, stop - start - step * steps, every)
+    offsets = offsets[np.argsort(offsets % step, kind="stable")]
+    return start + offsets[:, None] + step * np.arange(steps + 1)[None, :]
 
 
 def transitions(flights: Sequence[FlightLog], dt: float, *, rel_tol: float = 0.05
@@ -271,7 +320,7 @@ def transitions(flights: Sequence[FlightLog], dt: float, *, rel_tol: float = 0.0
     """
     X, U, Xn = [], [], []
     for f in flights:
-        for a, b in _regular_runs(f, dt, rel_tol):
+        for a, b in regular_runs(f, dt, rel_tol):
             X.append(f.x[a:b - 1])
             U.append(f.u[a:b - 1])
             Xn.append(f.x[a + 1:b])
@@ -298,14 +347,13 @@ def windows(flights: Sequence[FlightLog], horizon_steps: int, *, dt: float | Non
         if f.t.size < 2:
             continue
         step = f.dt if dt is None else dt
-        for a, b in _regular_runs(f, step, rel_tol):
-            starts = np.arange(a, b - H, int(stride))
-            if starts.size == 0:
+        for a, b in regular_runs(f, step, rel_tol):
+            rows = window_rows(a, b, H, every=int(stride))
+            if rows.shape[0] == 0:
                 continue
-            rows = starts[:, None] + np.arange(H + 1)[None, :]
             Xs.append(f.x[rows])
             Us.append(f.u[rows[:, :H]])
-            X0.append(f.x[starts])
+            X0.append(f.x[rows[:, 0]])
     if not X0:
         return np.zeros((0, NX)), np.zeros((0, H, NU)), np.zeros((0, H + 1, NX))
     return np.concatenate(X0), np.concatenate(Us), np.concatenate(Xs)
@@ -336,13 +384,16 @@ class NormalizationStats:
         object.__setattr__(self, "std", std)
 
     @classmethod
-    def fit(cls, Z, std_floor: float = 1e-6) -> NormalizationStats:
-        """Fit on samples ``Z (M, D)``; std below ``std_floor`` (constant features) becomes the floor."""
+    def fit(cls, Z, std_floor: float = 1e-6, *, name: str = "Z") -> NormalizationStats:
+        """Fit on samples ``Z (M, D)``; std below ``std_floor`` (constant features) becomes the floor.
+
+        ``name`` is the data's name in error messages. Population std (``ddof = 0``).
+        """
         Z = np.asarray(Z, dtype=float)
         if Z.ndim != 2 or Z.shape[0] < 1:
-            raise ValueError(f"Z: expected shape (M >= 1, D), got {Z.shape}")
+            raise ValueError(f"{name}: expected shape (M >= 1, D), got {Z.shape}")
         if not np.all(np.isfinite(Z)):
-            raise ValueError("Z: expected finite values (clean the data first)")
+            raise ValueError(f"{name}: expected finite values (clean the data first)")
         if not std_floor > 0:
             raise ValueError(f"std_floor: expected > 0, got {std_floor}")
         return cls(Z.mean(axis=0), np.maximum(Z.std(axis=0), std_floor))

@@ -8,6 +8,13 @@
   central-differenced velocities, for the continuous-time baseline;
 * :func:`split_flights`: train/validation by whole flights (the data package's split);
 * :func:`normalization`: mean/std with floors (constant columns must not blow up).
+
+Windowing, gap segmentation, stride subsampling and the mean/std fits are those of
+:mod:`almpc.data.preprocess` (:func:`~almpc.data.preprocess.regular_runs`,
+:func:`~almpc.data.preprocess.window_rows`, :func:`~almpc.data.preprocess.subsample_stride`,
+:class:`~almpc.data.preprocess.NormalizationStats`); this module only fixes the training
+parameters (:data:`GAP_TOL`, the std floors) and the training layout. The shipped models were
+trained with exactly these arrays (pinned by ``tests/learning/test_offline_datasets.py``).
 """
 
 from __future__ import annotations
@@ -18,17 +25,20 @@ import numpy as np
 
 from almpc.data import preprocess
 from almpc.data.flightlog import FlightLog
-from almpc.data.preprocess import butterworth_lowpass
+from almpc.data.preprocess import NormalizationStats, butterworth_lowpass, subsample_stride
 from almpc.models.mlp import NY, network_input
 from almpc.systems.state import Q, V, W
 
 INPUT_STD_FLOOR = 1e-3  # inputs are O(0.1..10) in SI units; a constant column stays O(1)
 OUTPUT_STD_FLOOR = 1e-8
+# A step more than 25 % off the flight's median step starts a new run: wide enough for the jitter of
+# logged time stamps, narrow enough to cut at one dropped sample (a 2x step).
+GAP_TOL = 0.25
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Normalization:
-    """``input_mean/std (14,)``, ``output_mean/std (n_out,)``."""
+    """``input_mean/std (14,)``, ``output_mean/std (n_out,)`` (writable copies: torch takes them)."""
 
     input_mean: np.ndarray
     input_std: np.ndarray
@@ -37,53 +47,42 @@ class Normalization:
 
 
 def normalization(z: np.ndarray, targets: np.ndarray) -> Normalization:
-    """Statistics of network inputs ``z (M, 14)`` and un-normalised targets ``(M, n_out)``."""
+    """Statistics of network inputs ``z (M, 14)`` and un-normalised targets ``(M, n_out)``.
+
+    :meth:`NormalizationStats.fit` with floors :data:`INPUT_STD_FLOOR` / :data:`OUTPUT_STD_FLOOR`.
+    """
     if z.shape[0] < 2:
         raise ValueError(f"training data: expected at least 2 samples, got {z.shape[0]}")
-    return Normalization(z.mean(0), np.maximum(z.std(0), INPUT_STD_FLOOR),
-                         targets.mean(0), np.maximum(targets.std(0), OUTPUT_STD_FLOOR))
+    inputs = NormalizationStats.fit(z, INPUT_STD_FLOOR, name="training data: network inputs")
+    outputs = NormalizationStats.fit(targets, OUTPUT_STD_FLOOR, name="training data: targets")
+    return Normalization(np.array(inputs.mean), np.array(inputs.std),
+                         np.array(outputs.mean), np.array(outputs.std))
 
 
-def _contiguous_segments(flight: FlightLog, tol: float = 0.25) -> list[tuple[int, int]]:
-    """``[start, stop)`` index ranges without time gaps (a gap: step > (1 + tol) * median)."""
-    if flight.t.size < 2:
-        return []
-    dt = np.diff(flight.t)
-    breaks = np.flatnonzero(np.abs(dt - flight.dt) > tol * flight.dt) + 1
-    edges = np.concatenate([[0], breaks, [flight.t.size]])
-    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True) if b - a >= 2]
-
-
-def subsample_stride(flight: FlightLog, dt: float) -> int:
-    """Integer ratio of the model step ``dt`` to the flight's sample period (ValueError if none)."""
-    ratio = dt / flight.dt
-    stride = int(round(ratio))
-    if stride < 1 or abs(ratio - stride) > 1e-3 * ratio:
-        raise ValueError(f"dt: model step {dt} s is not an integer multiple of flight {flight.name!r}'s "
-                         f"sample period {flight.dt:.6g} s")
-    return stride
+def _runs(flight: FlightLog) -> list[tuple[int, int]]:
+    """Gap-free row ranges of ``flight`` at its median step (:data:`GAP_TOL`)."""
+    return preprocess.regular_runs(flight, None, GAP_TOL)
 
 
 def transition_windows(flights: list[FlightLog], dt: float, steps: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """All windows of ``steps`` transitions at step ``dt``: ``X (M, steps+1, 13)``, ``U (M, steps, 4)``.
 
-    ``U[:, j]`` is the logged input at the start of transition ``j`` (held over ``dt``).
+    ``U[:, j]`` is the logged input at the start of transition ``j`` (held over ``dt``). A flight
+    logged ``s`` times faster than ``dt`` gives the windows of each of its ``s`` subsampled phases.
+    Order: flight, gap-free run, phase, start.
     """
     if steps < 1:
         raise ValueError(f"steps: expected >= 1, got {steps}")
     xs, us = [], []
     for flight in flights:
+        if flight.t.size < 2:
+            continue
         stride = subsample_stride(flight, dt)
-        for a, b in _contiguous_segments(flight):
-            for phase in range(stride):
-                x = flight.x[a + phase:b:stride]
-                u = flight.u[a + phase:b:stride]
-                n = x.shape[0] - steps
-                if n < 1:
-                    continue
-                idx = np.arange(n)[:, None] + np.arange(steps + 1)[None, :]
-                xs.append(x[idx])
-                us.append(u[idx[:, :steps]])
+        for a, b in _runs(flight):
+            rows = preprocess.window_rows(a, b, steps, step=stride)
+            if rows.shape[0]:
+                xs.append(flight.x[rows])
+                us.append(flight.u[rows[:, :steps]])
     if not xs:
         raise ValueError(f"flights: no window of {steps} transitions at dt = {dt} s "
                          f"in {len(flights)} flights")
@@ -129,7 +128,7 @@ def acceleration_samples(flights: list[FlightLog], cutoff_hz: float, order: int 
     """``(z (M, 14), acc (M, 6))`` over all samples of all flights (continuous-time baseline)."""
     zs, accs = [], []
     for flight in flights:
-        for a, b in _contiguous_segments(flight):
+        for a, b in _runs(flight):
             if b - a < 3 * (order + 1):
                 continue  # too short to filter
             seg = flight.slice(a, b)
@@ -168,6 +167,6 @@ def split_flights(flights: list[FlightLog], *, val_fraction: float = 0.2, val_fi
     return list(train), list(val)
 
 
-__all__ = ["NY", "Normalization", "acceleration_labels", "acceleration_samples", "align_quaternion_sign",
-           "discrete_targets", "next_state_outputs", "normalization", "split_flights", "subsample_stride",
-           "transition_windows"]
+__all__ = ["GAP_TOL", "NY", "Normalization", "acceleration_labels", "acceleration_samples",
+           "align_quaternion_sign", "discrete_targets", "next_state_outputs", "normalization",
+           "split_flights", "subsample_stride", "transition_windows"]
