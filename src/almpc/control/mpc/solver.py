@@ -34,6 +34,7 @@ from almpc.systems.state import NU, NX, Q, W
 from .config import MPCConfig
 from .dynamics import compose_steps, rollout_steps
 from .qp import QPData, make_qp
+from .solver_kernels import fill_qp, interpolate_guess, step_size
 
 BOUNDED_STATES = np.array([3, 4, 5, 10, 11, 12])  # v (3) and w (3)
 
@@ -154,7 +155,7 @@ class MPCSolver:
             self._shift(intervals)
 
     def _shift(self, intervals: float) -> None:
-        if self._X is None or intervals <= 0:
+        if self._X is None or not intervals > 0:  # (NaN: no shift)
             return
         N = self.config.N
         if float(intervals).is_integer():  # whole intervals: a plain copy, the tail held
@@ -164,15 +165,8 @@ class MPCSolver:
             U[:max(N - n, 0)], U[max(N - n, 0):] = self._U[n:], self._U[-1]
             self._X, self._U = X, U
             return
-        s = np.clip(np.arange(N + 1) + intervals, 0, N)
-        i0 = np.minimum(np.floor(s).astype(int), N - 1)
-        a = (s - i0)[:, None]
-        X = (1 - a) * self._X[i0] + a * self._X[i0 + 1]
-        Ue = np.vstack([self._U, self._U[-1:]])
-        su = np.clip(np.arange(N) + intervals, 0, N - 1)
-        j0 = np.minimum(np.floor(su).astype(int), N - 1)
-        b = (su - j0)[:, None]
-        U = (1 - b) * Ue[j0] + b * Ue[j0 + 1]
+        # linear interpolation, compiled (the numpy expressions cost ~15 array operations per step)
+        X, U = interpolate_guess(self._X, self._U, float(intervals))
         self._X, self._U = X, U
 
     @property
@@ -216,7 +210,8 @@ class MPCSolver:
             t_qp += time.perf_counter() - t1
             qp_iters += stats.iterations
             d = self._qp_data
-            if not np.isfinite(d.du.sum() + d.dx.sum()) or stats.status == 3:  # NaN and inf propagate
+            finite, step = step_size(d.dx, d.du)
+            if not finite or stats.status == 3:
                 return self._failure(SolveStatus.NAN_DETECTED, x_ref, u_ref, t_start, t_lin, t_qp, it,
                                      qp_iters)
             if stats.status in (2, 4):
@@ -226,15 +221,14 @@ class MPCSolver:
                 status = SolveStatus.QP_MAX_ITERATIONS
             X += d.dx
             U += d.du
-            if cfg.max_iterations > 1:
-                step = max(np.max(np.abs(d.dx)), np.max(np.abs(d.du)))
-                if step < cfg.tolerance:
-                    break
+            if cfg.max_iterations > 1 and step < cfg.tolerance:
+                break
         else:
             if cfg.max_iterations > 1 and status is SolveStatus.SUCCESS:
                 status = SolveStatus.MAX_ITERATIONS
         self._X, self._U = X, U
-        u0 = np.clip(U[0], self._u_lb, self._u_ub)  # HPIPM meets bounds to its tolerance; make it exact
+        # HPIPM meets bounds to its tolerance; make them exact (np.clip's values, without its ~3 us)
+        u0 = np.minimum(np.maximum(U[0], self._u_lb), self._u_ub)
         timings = {"linearize": t_lin, "qp": t_qp, "total": time.perf_counter() - t_start}
         return MPCResult(u0, X.copy(), U.copy(), status, it, qp_iters, timings, self.interval)
 
@@ -258,31 +252,21 @@ class MPCSolver:
     def _build_qp(self, X, U, x_ref, u_ref, weights, params) -> bool:
         d, cfg, lm = self._qp_data, self.config, self.config.levenberg_marquardt
         Xn, A, B = compose_steps(self.dynamics, X[:-1], U, params, self.steps_per_interval)
-        if not np.isfinite(Xn.sum() + A.sum() + B.sum()):  # NaN and inf propagate through sums
+        # one compiled call: finiteness of the linearisation, A, B, b, r, the bounds and (raw
+        # residual) q, and Q when the weights changed (the Hessian blocks only change with them)
+        raw, write_Q = self.residual is None, weights is not self._q_weights
+        if not fill_qp(X, U, x_ref, u_ref, weights, cfg.u_weights, lm, Xn, A, B, self._x_lb, self._x_ub,
+                       self._u_lb, self._u_ub, d.idx_bx, raw, raw and write_Q, d.A, d.B, d.b, d.Q, d.q, d.r,
+                       d.lbx, d.ubx, d.lbu, d.ubu):
             return False
-        d.A[...], d.B[...] = A, B
-        np.subtract(Xn, X[1:], out=d.b)
-        if self.residual is None:
-            if weights is not self._q_weights:  # the Hessian blocks only change with the weights
-                d.Q[...] = 0.0
-                diag = np.arange(NX)
-                d.Q[:, diag, diag] = weights + lm
-                self._q_weights = weights
-            np.subtract(X, x_ref, out=d.q)
-            d.q *= weights
+        if raw:
+            self._q_weights = weights
         else:
             r, J = self.residual(X, x_ref)
             JW = J.transpose(0, 2, 1) * weights[:, None, :]
             d.Q[...] = JW @ J + lm * np.eye(NX)
             d.q[...] = np.einsum("mij,mj->mi", JW, r)
             self._q_weights = None
-        np.subtract(U, u_ref, out=d.r)
-        d.r *= cfg.u_weights
-        xb = X[:, BOUNDED_STATES]
-        np.subtract(self._x_lb, xb, out=d.lbx)
-        np.subtract(self._x_ub, xb, out=d.ubx)
-        np.subtract(self._u_lb, U, out=d.lbu)
-        np.subtract(self._u_ub, U, out=d.ubu)
         return True
 
     def _stage_weights(self, state_weights) -> np.ndarray:
