@@ -68,7 +68,7 @@ def test_table_counts_wins_against_static_and_against_the_control():
     table = paper.ua_ablation_table(rows)
     lines = table.splitlines()
     assert lines[0] == "| trajectory | static | ua | ua_fixed_weights |"
-    assert lines[2] == "| a | 1.0000 ± 0.0000 | 0.5000 ± 0.0000 (-50 %) | 0.4000 ± 0.0000 (-60 %) |"
+    assert lines[2] == "| a | 1 ± 0 | 0.5 ± 0 (-50 %) | 0.4 ± 0 (-60 %) |"
     assert "crashed 1/3" in lines[4]
     # ua: a, b beat static (c crashed); vs its control only b; the control beats static on a and c
     assert lines[-1] == ("| **beats** |  | 2/3 vs static, 1/3 vs ua_fixed_weights | 2/3 vs static |")

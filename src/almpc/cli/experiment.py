@@ -1,7 +1,7 @@
 """``almpc experiment NAME``: one of the paper's closed-loop experiments -> results table.
 
     almpc experiment payload --out results/          # writes results/payload.md and .json
-    almpc experiment ua_ablation --loops 2 --model my_model.npz --seeds 5
+    almpc experiment ua_ablation --loops 2 --model my_model.npz --seeds 5   # + Table V summary
 
 Names: payload, mixed_props, wind, ua_ablation, loops, mass_growth, hyperparams (see
 ``almpc.experiments.paper``). Flights are simulated at 100 Hz; expect seconds of wall time
@@ -38,7 +38,7 @@ def register(sub) -> None:
 def main(args) -> int:
     from threadpoolctl import threadpool_limits
 
-    from almpc.experiments.paper import ExperimentConfig, markdown_mean_std, run_experiment
+    from almpc.experiments.paper import SUMMARIES, ExperimentConfig, markdown_mean_std, run_experiment
 
     controllers = None if args.controllers is None else tuple(c.strip() for c in args.controllers.split(","))
     options = {} if args.options is None else json.loads(args.options)
@@ -53,5 +53,7 @@ def main(args) -> int:
         print(json.dumps({"experiment": args.name, "table": str(md), "rows": rows}))
     else:
         print(markdown_mean_std(rows))
+        if args.name in SUMMARIES:  # e.g. ua_ablation's Table V with the fixed-weights control
+            print(SUMMARIES[args.name](rows))
         print(f"written: {md} and {md.with_suffix('.json')}")
     return 0

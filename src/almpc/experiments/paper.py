@@ -187,7 +187,7 @@ def _beats(a: dict, b: dict) -> bool:
 
 
 def _cell(row: dict, static: dict | None) -> str:
-    text = f"{row['position_rmse_m']:.4f} ± {row['position_rmse_m_std']:.4f}"
+    text = f"{_fmt(row['position_rmse_m'])} ± {_fmt(row['position_rmse_m_std'])}"
     if static is not None and static["position_rmse_m"] > 0:
         text += f" ({100 * (row['position_rmse_m'] / static['position_rmse_m'] - 1):+.0f} %)"
     if row["crashed"]:
