@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from almpc.control.mpc.qp import QPData
-from almpc.control.mpc.solver import BOUNDED_STATES
+from almpc.control.mpc.solver import BOUNDED_STATES, _align_quaternions
 from almpc.control.mpc.solver_kernels import all_finite, fill_qp, interpolate_guess, step_size
 
 N = 20
@@ -93,3 +93,38 @@ def test_step_size_and_finiteness():
     finite, step = step_size(dx, du)
     assert not finite and np.isnan(step)
     assert all_finite(np.ones((2, 3, 4))) and not all_finite(np.array([[0.0, np.nan]]))
+
+
+def numpy_aligned(x_ref, x0):
+    """The numpy quaternion alignment of MPCSolver before it was compiled."""
+    q = x_ref[:, 6:10]
+    first = float(q[0] @ x0[6:10])
+    consecutive = np.einsum("ij,ij->i", q[1:], q[:-1])
+    if first >= 0 and consecutive.min() >= 0:
+        return x_ref
+    flip = np.cumprod(np.where(np.concatenate([[first], consecutive]) < 0, -1.0, 1.0)) < 0
+    out = x_ref.copy()
+    out[flip, 6:10] *= -1.0
+    return out
+
+
+@pytest.mark.parametrize("signs", ["none", "x0", "one stage", "alternating", "random"])
+def test_quaternion_alignment_equals_the_numpy_one(signs):
+    rng = np.random.default_rng(4)
+    x_ref = rng.normal(size=(N + 1, 13))
+    q = np.array([0.9, 0.1, -0.2, 0.3])
+    x_ref[:, 6:10] = q + rng.normal(size=(N + 1, 4)) * 0.05  # one hemisphere
+    x0 = rng.normal(size=13)
+    x0[6:10] = q
+    if signs == "x0":
+        x0[6:10] *= -1
+    elif signs == "one stage":
+        x_ref[7, 6:10] *= -1
+    elif signs == "alternating":
+        x_ref[::2, 6:10] *= -1
+    elif signs == "random":
+        x_ref[rng.uniform(size=N + 1) < 0.5, 6:10] *= -1
+    got, want = _align_quaternions(x_ref, x0), numpy_aligned(x_ref, x0)
+    np.testing.assert_array_equal(got, want)
+    assert (got is x_ref) == (signs == "none")
+    assert np.all(np.einsum("ij,ij->i", got[1:, 6:10], got[:-1, 6:10]) > 0) and got[0, 6:10] @ x0[6:10] > 0

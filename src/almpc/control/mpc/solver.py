@@ -29,12 +29,12 @@ from collections.abc import Callable
 import numpy as np
 
 from almpc.sim.commands import CollectiveThrustBodyRates, RotorThrusts
-from almpc.systems.state import NU, NX, Q, W
+from almpc.systems.state import NU, NX, W
 
 from .config import MPCConfig
 from .dynamics import compose_steps, rollout_steps
 from .qp import QPData, make_qp
-from .solver_kernels import fill_qp, interpolate_guess, step_size
+from .solver_kernels import fill_qp, interpolate_guess, quaternion_flips, step_size
 
 BOUNDED_STATES = np.array([3, 4, 5, 10, 11, 12])  # v (3) and w (3)
 
@@ -88,7 +88,7 @@ class MPCResult:
         rates = self.X[stage, W]
         if not np.isfinite(rates).all() and self.fallback_rates is not None:
             rates = self.fallback_rates  # failed solve: no plan, follow the reference's rates
-        return CollectiveThrustBodyRates(float(np.sum(self.u0)), rates.copy())
+        return CollectiveThrustBodyRates(float(self.u0.sum()), rates.copy())
 
 
 Residual = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -312,12 +312,9 @@ def _align_quaternions(x_ref: np.ndarray, x0: np.ndarray) -> np.ndarray:
 
     The raw-component cost would otherwise ask for a full turn when the signs disagree.
     """
-    q = x_ref[:, Q]
-    first = float(q[0] @ x0[Q])
-    consecutive = np.einsum("ij,ij->i", q[1:], q[:-1])
-    if first >= 0 and consecutive.min() >= 0:
+    any_flip, flip = quaternion_flips(x_ref, x0)  # compiled: ~6 array operations less per step
+    if not any_flip:
         return x_ref
-    flip = np.cumprod(np.where(np.concatenate([[first], consecutive]) < 0, -1.0, 1.0)) < 0
     out = x_ref.copy()
     out[flip, 6:10] *= -1.0
     return out

@@ -103,3 +103,28 @@ def step_size(dx, du):
                 return False, math.nan
             step = max(step, abs(v))
     return True, step
+
+
+@nb.njit(**_JIT)
+def quaternion_flips(x_ref, x0):
+    """``(any, flip (N+1,))``: the stages of ``x_ref (N+1, 13)`` whose quaternion (columns 6:10)
+    must change sign so that each lies in the hemisphere of the one before, the first in ``x0``'s.
+
+    ``flip[k]`` is the parity of the negative dot products up to stage ``k``.
+    """
+    n = x_ref.shape[0]
+    flip = np.zeros(n, dtype=np.bool_)
+    d = 0.0
+    for c in range(6, 10):
+        d += x_ref[0, c] * x0[c]
+    odd = d < 0
+    flip[0] = any_flip = odd
+    for k in range(1, n):
+        d = 0.0
+        for c in range(6, 10):
+            d += x_ref[k, c] * x_ref[k - 1, c]
+        if d < 0:
+            odd = not odd
+        flip[k] = odd
+        any_flip = any_flip or odd
+    return any_flip, flip
