@@ -10,7 +10,8 @@ from almpc.systems.vehicles import PAPER_QUADROTOR
 
 KEYS = ("model_prediction", "model_update_sgd", "model_update_sgd_compiled", "model_update_rls",
         "unscented_transform", "unscented_transform_compiled", "static_step_wall", "adaptive_step_wall",
-        "adaptive_update", "adaptive_unscented", "adaptive_mpc", "adaptive_total")
+        "adaptive_update", "adaptive_unscented", "adaptive_mpc", "adaptive_total", "mpc_linearize_numpy",
+        "mpc_linearize_compiled", "adaptive_mpc_linearize", "adaptive_mpc_qp")
 
 
 @pytest.mark.parametrize("hidden", [(64, 32, 32), (16, 8)])
@@ -27,3 +28,4 @@ def test_bench_architecture_reports_every_component(hidden):
     # the controller's own split adds up to its total (timers inside one step)
     parts = out["adaptive_update"]["median_ms"] + out["adaptive_unscented"]["median_ms"]
     assert parts < out["adaptive_total"]["median_ms"]
+    assert out["adaptive_mpc_linearize"]["max_ms"] < out["adaptive_mpc"]["max_ms"]

@@ -3,13 +3,15 @@
 Per architecture (hidden sizes of the learned model): model prediction (one ``step``), model
 update (one SGD ``observe``: forward error, buffer, gradient, step; numpy reference, compiled, and
 the RLS one), the unscented transform (25 sigma points through the network; numpy reference and
-compiled ``FastModelUT``), the MPC solve (one SQP-RTI
-iteration with the learned model) and the whole Adaptive control step (update + UT + weights +
-MPC). Baselines in the same run: the whole step of the Nominal MPC and of Static (learned model,
-no UT, no update). The 64-32-32 row times the shipped trained model (50 ms step), the others a
-network of their sizes equal to the linearised nominal model (``bench_model``). The states fed to the
-controller follow the circle reference with seeded noise so the warm start sees realistic
-changes. Median and p99 over ``--calls`` calls after ``--warmup``.
+compiled ``FastModelUT``), the learned model's linearisation over the N = 20 stages of a solve
+(numpy reference and compiled), the MPC solve (one SQP-RTI iteration with the learned model,
+split into linearisation + QP assembly and the QP) and the whole Adaptive control step (update +
+UT + weights + MPC). Baselines in the same run: the whole step of the Nominal MPC and of Static
+(learned model, no UT, no update). The 64-32-32 row times the shipped trained model (50 ms
+step), the others a network of their sizes equal to the linearised nominal model
+(``bench_model``). The states fed to the controller follow the circle reference with seeded
+noise so the warm start sees realistic changes. Median and p99 over ``--calls`` calls after
+``--warmup``.
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ def bench_model(hidden, vehicle, seed: int):
 
 def bench_architecture(hidden, vehicle, ref, calls: int, warmup: int, rng) -> dict:
     from almpc.control.controllers import ActiveLearningOptions, make_controller
+    from almpc.control.mpc import LearnedDynamics
     from almpc.learning.online import RLSLastLayer, SGDLastLayer
     from almpc.uncertainty.unscented import UnscentedTransform
 
@@ -111,18 +114,29 @@ def bench_architecture(hidden, vehicle, ref, calls: int, warmup: int, rng) -> di
             warmup=warmup),
     }
     options = ActiveLearningOptions(diagnostics=False, lr=lr)
+    # the MPC's linearisation alone: N stages of consecutive states (as a warm-started guess)
+    compiled_dyn, numpy_dyn = LearnedDynamics(model), LearnedDynamics(model)
+    numpy_dyn.compiled = False
+    stages = [(k + np.arange(options.N)) % n for k in range(n)]  # (wrapping when n < N)
+    windows = [(X[i], U[i]) for i in stages]
+    for name, dyn in (("mpc_linearize_numpy", numpy_dyn), ("mpc_linearize_compiled", compiled_dyn)):
+        rows[name] = time_calls(_cycle(lambda k, xu, dyn=dyn: dyn.linearize(*xu, (W_last, b_last)), windows),
+                                calls=calls, warmup=warmup)
     adaptive = make_controller("adaptive", vehicle, ref, model=model, options=options)
     static = make_controller("static", vehicle, ref, model=model, options=options)
     static.reset(X[0])
     rows["static_step_wall"] = time_calls(_cycle(lambda k, x: static.step(0.01 * k, x), X), calls=calls,
                                           warmup=warmup)
     adaptive.reset(X[0])
-    parts = {key: [] for key in ("update", "unscented", "mpc", "total")}
+    parts = {key: [] for key in ("update", "unscented", "mpc", "total", "mpc_linearize", "mpc_qp")}
 
     def control_step(k, x):
         adaptive.step(0.01 * k, x)
-        for key in parts:
-            parts[key].append(adaptive.diagnostics["timings"][key])
+        timings, solve = adaptive.diagnostics["timings"], adaptive.inner.diagnostics["timings"]
+        for key in ("update", "unscented", "mpc", "total"):
+            parts[key].append(timings[key])
+        parts["mpc_linearize"].append(solve["linearize"])  # linearisation + QP assembly
+        parts["mpc_qp"].append(solve["qp"])
 
     rows["adaptive_step_wall"] = time_calls(_cycle(control_step, X), calls=calls, warmup=warmup)
     learners = (sgd, rls, sgd_fast, adaptive.learner)
