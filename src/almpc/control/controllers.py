@@ -36,7 +36,7 @@ from types import MappingProxyType
 import numpy as np
 
 from almpc.control.weighting import UncertaintyWeighting, output_to_tangent_covariance, uncertainty_weights
-from almpc.learning.online import RLSLastLayer, SGDLastLayer, aligned_next_state
+from almpc.learning.online import GAIN_LOCKS, RLSLastLayer, SGDLastLayer, aligned_next_state
 from almpc.models.mlp import DiscreteTimeMLP
 from almpc.sim.commands import Command
 from almpc.systems.state import NDX, NX, state_boxminus
@@ -88,6 +88,8 @@ class ActiveLearningOptions:
         batch_size, lr: SGD buffer ``B`` and learning rate.
         prior_weight, max_step: SGD safeguards beyond the paper, off by default: L2 pull toward the
             offline last layer and a trust region on one update (see SGDLastLayer).
+        gain_lock: SGD safeguard beyond the paper, "none" by default: "collective" / "all" keep the
+            model's input gain at each transition (SGDLastLayer; the mass-growth crash).
         forgetting, prior_variance, noise_variance: RLS options (see RLSLastLayer).
         alpha, kappa, beta: unscented-transform parameters.
         estimate_std: UT prior std per block (p [m], v [m/s], theta [rad], w [rad/s]).
@@ -134,6 +136,7 @@ class ActiveLearningOptions:
     compiled: bool = True
     measured_input: bool = True
     fixed_state_weights: tuple | None = None
+    gain_lock: str = "none"
 
     def __post_init__(self):
         if self.fixed_state_weights is not None:
@@ -146,6 +149,9 @@ class ActiveLearningOptions:
             raise ValueError(f"learner: expected one of {LEARNERS}, got {self.learner!r}")
         if self.epistemic and self.learner != "rls":
             raise ValueError("epistemic: needs learner='rls' (SGD has no posterior covariance)")
+        if self.gain_lock not in GAIN_LOCKS or (self.gain_lock != "none" and self.learner != "sgd"):
+            raise ValueError(f"gain_lock: expected one of {GAIN_LOCKS}, and 'none' unless learner='sgd'; "
+                             f"got {self.gain_lock!r} with learner={self.learner!r}")
         if int(self.input_delay_steps) != self.input_delay_steps or self.input_delay_steps < 0:
             raise ValueError(f"input_delay_steps: expected an integer >= 0, got {self.input_delay_steps}")
         std = np.asarray(self.estimate_std, float)
@@ -255,7 +261,7 @@ class ActiveLearningMPC:
         forward = None if self.fast is None else self.fast.features_and_step
         self.learner = (SGDLastLayer(model, batch_size=opt.batch_size, lr=opt.lr,
                                      prior_weight=opt.prior_weight, max_step=opt.max_step, forward=forward,
-                                     compiled=opt.compiled)
+                                     compiled=opt.compiled, gain_lock=opt.gain_lock)
                         if opt.learner == "sgd" else
                         RLSLastLayer(model, forgetting=opt.forgetting, prior_variance=opt.prior_variance,
                                      noise_variance=opt.noise_variance))

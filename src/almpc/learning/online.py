@@ -42,14 +42,26 @@ biasing ``v'``. The reported forward error uses the model's own step (trapezoid 
   output (physical units: times ``output_std^2``). ``P`` is only divided by ``lambda`` while its
   trace is below the prior's, which stops the covariance wind-up that forgetting causes when the
   data do not excite every direction (hover).
+
+Input-gain lock (SGD, beyond the paper, off by default): a step along ``phi`` that corrects the
+prediction at an operating point also changes the model's input Jacobian ``dy/du = W dphi/du``
+there, by an amount set by the features' geometry, not by the data (near a steady operating point
+the buffer barely varies ``u``, so it cannot identify that Jacobian). Under slow mass growth this
+drift took the shipped model's collective-thrust gain to ~1/3 of the true one and crashed the
+vehicle (docs/active_learning.md, "Mass growth"). ``gain_lock`` projects each step onto the
+directions that leave ``W dphi/du`` unchanged at the newest transition, along the collective
+input ``(1, 1, 1, 1)`` ("collective") or along every input ("all"): the value at the operating
+point is still fitted, the input gain stays the offline model's there.
 """
 
 from __future__ import annotations
 
+import math
+
 import numba as nb
 import numpy as np
 
-from almpc.models.mlp import DiscreteTimeMLP
+from almpc.models.mlp import DiscreteTimeMLP, elu, elu_grad, network_input
 from almpc.systems.state import NX, Q, V, W
 
 
@@ -93,6 +105,75 @@ def normalised_target(model: DiscreteTimeMLP, x_prev, x_now, y_pred=None) -> np.
         q_now = q_now * np.sum(q_now * raw, axis=-1, keepdims=True)
     o = np.concatenate([x_now[..., V], q_now, x_now[..., W]], axis=-1)
     return (o - base - model.output_mean) / model.output_std
+
+
+GAIN_LOCKS = ("none", "collective", "all")
+# input directions whose gain each lock keeps (columns, unit norm)
+_LOCK_DIRECTIONS = {"collective": np.full((4, 1), 0.5), "all": np.eye(4)}
+
+
+def feature_input_jacobian(model: DiscreteTimeMLP, x, u) -> np.ndarray:
+    """``d phi / du (H, 4)`` of the last hidden activations at one state ``x (13,)`` and input ``u (4,)``
+    (forward mode through the ELU layers of :meth:`DiscreteTimeMLP.features`; ``u`` is the last 4
+    network inputs and is not rotated by the network frame)."""
+    z = network_input(model.to_network_frame(np.asarray(x, float)), np.asarray(u, float))
+    h = (z - model.input_mean) / model.input_std
+    dh = np.zeros((h.size, 4))
+    dh[-4:] = np.diag(1.0 / model.input_std[-4:])
+    for w, b in zip(model.weights[:-1], model.biases[:-1], strict=True):
+        a = w @ h + b
+        h, dh = elu(a), elu_grad(a)[:, None] * (w @ dh)
+    return dh
+
+
+def gain_lock_basis(model: DiscreteTimeMLP, x, u, lock: str) -> np.ndarray:
+    """Orthonormal ``(H, k)`` basis of the feature directions ``dphi/du d`` for the lock's input
+    directions ``d`` at ``(x, u)``; a step ``dW`` with ``dW @ basis = 0`` keeps ``W dphi/du d``.
+    ``k = 0`` for "none" (and for directions the features do not respond to)."""
+    if lock not in GAIN_LOCKS:
+        raise ValueError(f"gain_lock: expected one of {GAIN_LOCKS}, got {lock!r}")
+    if lock == "none":
+        return np.zeros((model.feature_dim, 0))
+    C = feature_input_jacobian(model, x, u) @ _LOCK_DIRECTIONS[lock]
+    U, s, _ = np.linalg.svd(C, full_matrices=False)
+    keep = s > 1e-10 * s[0] if s[0] > 0 else np.zeros(s.size, bool)  # rank-deficient directions
+    return np.ascontiguousarray(U[:, keep])
+
+
+@nb.njit(cache=True, nogil=True)
+def _lock_basis_compiled(h, D, hidden_W, hidden_b):
+    """:func:`gain_lock_basis` compiled: forward-mode derivatives of the features along the input
+    directions ``D (14, k)`` (already divided by the input std) at the normalised network input
+    ``h (14,)``, then modified Gram-Schmidt (columns below 1e-10 of the largest are dropped)."""
+    for layer in range(len(hidden_W)):
+        a = hidden_W[layer] @ h + hidden_b[layer]
+        dD = hidden_W[layer] @ D
+        h = np.empty_like(a)
+        for i in range(a.size):
+            h[i] = a[i] if a[i] > 0 else math.expm1(a[i])
+            g = 1.0 if a[i] > 0 else math.exp(a[i])
+            for c in range(dD.shape[1]):
+                dD[i, c] *= g
+        D = dD
+    H, k = D.shape
+    largest = 0.0
+    for c in range(k):
+        largest = max(largest, math.sqrt(np.sum(D[:, c] ** 2)))
+    out = np.zeros((H, k))
+    m = 0
+    for c in range(k):
+        v = D[:, c].copy()
+        for j in range(m):
+            dot = 0.0
+            for i in range(H):
+                dot += out[i, j] * v[i]
+            for i in range(H):
+                v[i] -= dot * out[i, j]
+        norm = math.sqrt(np.sum(v**2))
+        if norm > 1e-10 * largest:
+            out[:, m] = v / norm
+            m += 1
+    return np.ascontiguousarray(out[:, :m])
 
 
 def _numpy_forward(model: DiscreteTimeMLP):
@@ -139,8 +220,9 @@ def _target_compiled(x_prev, x_now, y_pred, out_mean, out_std, residual):
 
 
 @nb.njit(cache=True, nogil=True)
-def _sgd_step_compiled(W, b, phi, target, n, lr, prior_weight, W0, b0, max_step):
-    """One step of :meth:`SGDLastLayer.observe` on the first ``n`` buffered rows, in place."""
+def _sgd_step_compiled(W, b, phi, target, n, lr, prior_weight, W0, b0, max_step, lock):
+    """One step of :meth:`SGDLastLayer.observe` on the first ``n`` buffered rows, in place; ``lock
+    (H, k)``: orthonormal feature directions the step is projected away from (``k = 0``: none)."""
     rows, H = W.shape
     dW = np.zeros((rows, H))
     db = np.zeros(rows)
@@ -160,6 +242,12 @@ def _sgd_step_compiled(W, b, phi, target, n, lr, prior_weight, W0, b0, max_step)
             db[j] += 2.0 * prior_weight * (b[j] - b0[j])
             for h in range(H):
                 dW[j, h] += 2.0 * prior_weight * (W[j, h] - W0[j, h])
+        for c in range(lock.shape[1]):  # dW_j <- dW_j - (dW_j q_c) q_c^T
+            dot = 0.0
+            for h in range(H):
+                dot += dW[j, h] * lock[h, c]
+            for h in range(H):
+                dW[j, h] -= dot * lock[h, c]
         norm2 += db[j] * db[j]
         for h in range(H):
             norm2 += dW[j, h] * dW[j, h]
@@ -194,6 +282,9 @@ class SGDLastLayer:
       ``phi^T phi`` (features of order 1), so ``mu ~ 1e-2..1`` is a soft to firm pull.
     * ``max_step``: a trust region on one update, ``||Delta theta||_F <= max_step`` (the step is
       scaled down, direction kept); it bounds how far a single outlier transition can move the model.
+    * ``gain_lock``: "collective" or "all" projects every step (prior pull included, before the
+      trust region) so that the model's input Jacobian along those inputs is unchanged at the
+      newest transition (module doc, "Input-gain lock").
 
     Args:
         model: the offline model; its last layer is the initial value (the model is not mutated).
@@ -205,11 +296,12 @@ class SGDLastLayer:
             computation as the model's (e.g. the compiled ``FastModelUT.features_and_step``).
         compiled: target and SGD step as compiled loops (the control loop; equal to the numpy
             reference to round-off, tested).
+        gain_lock: "none" (the paper), "collective" or "all" (see above).
     """
 
     def __init__(self, model: DiscreteTimeMLP, *, batch_size: int = 20, lr: float = 2e-4,
                  prior_weight: float = 0.0, max_step: float | None = None, forward=None,
-                 compiled: bool = False):
+                 compiled: bool = False, gain_lock: str = "none"):
         if int(batch_size) != batch_size or batch_size < 1:
             raise ValueError(f"batch_size: expected an integer >= 1, got {batch_size}")
         if not lr > 0:
@@ -218,7 +310,16 @@ class SGDLastLayer:
             raise ValueError(f"prior_weight: expected >= 0, got {prior_weight}")
         if max_step is not None and not max_step > 0:
             raise ValueError(f"max_step: expected > 0 or None, got {max_step}")
+        if gain_lock not in GAIN_LOCKS:
+            raise ValueError(f"gain_lock: expected one of {GAIN_LOCKS}, got {gain_lock!r}")
         self.model = model
+        self.gain_lock = gain_lock
+        # the compiled lock's constants: the input directions in normalised units, the hidden layers
+        D = np.zeros((model.input_mean.size, 4))
+        D[-4:] = np.diag(1.0 / model.input_std[-4:])
+        self._lock_D = np.ascontiguousarray(D @ _LOCK_DIRECTIONS.get(gain_lock, np.zeros((4, 0))))
+        self._hidden = (tuple(np.ascontiguousarray(w) for w in model.weights[:-1]),
+                        tuple(np.ascontiguousarray(b) for b in model.biases[:-1]))
         self.batch_size = int(batch_size)
         self.lr = float(lr)
         self.prior_weight = float(prior_weight)
@@ -262,6 +363,16 @@ class SGDLastLayer:
             db += 2.0 * self.prior_weight * (self._b - b0)
         return dW, db
 
+    def _lock_basis(self, x, u) -> np.ndarray:
+        """``(H, k)`` basis the step is projected away from (:func:`gain_lock_basis`)."""
+        if self.gain_lock == "none":
+            return np.zeros((self.model.feature_dim, 0))
+        if not self.compiled:
+            return gain_lock_basis(self.model, x, u, self.gain_lock)
+        m = self.model
+        h = (network_input(m.to_network_frame(x), u) - m.input_mean) / m.input_std
+        return _lock_basis_compiled(h, self._lock_D, *self._hidden)
+
     def loss(self, phi, target) -> float:
         """The loss :meth:`gradient` differentiates (for tests and diagnostics)."""
         resid = target - (phi @ self._W.T + self._b)
@@ -281,6 +392,7 @@ class SGDLastLayer:
         err = float(np.sum((aligned_next_state(x_now, pred) - pred) ** 2))
         slot = self._count % self.batch_size
         self._phi[slot] = phi
+        lock = self._lock_basis(x_prev, u_prev)
         if self.compiled:
             m = self.model
             self._target[slot] = _target_compiled(m.to_network_frame(x_prev),
@@ -289,12 +401,15 @@ class SGDLastLayer:
             self._count += 1
             W0, b0 = m.last_layer
             _sgd_step_compiled(self._W, self._b, self._phi, self._target, self.num_buffered, self.lr,
-                               self.prior_weight, W0, b0, -1.0 if self.max_step is None else self.max_step)
+                               self.prior_weight, W0, b0, -1.0 if self.max_step is None else self.max_step,
+                               lock)
             return err
         self._target[slot] = normalised_target(self.model, x_prev, x_now, y)
         self._count += 1
         n = self.num_buffered
         dW, db = self.gradient(self._phi[:n], self._target[:n])
+        if lock.shape[1]:
+            dW = dW - (dW @ lock) @ lock.T
         step = self.lr
         if self.max_step is not None:
             norm = self.lr * float(np.sqrt(np.sum(dW**2) + np.sum(db**2)))
