@@ -7,7 +7,8 @@ wind            Fig. 6c: six controllers, gusty wind (peaks near 3 m/s), hover a
 ua_ablation     Table V: Static vs Static+UA on the six test trajectories, and Static with the
                 UA flight's time-mean weights (control: constant re-weighting vs time variation)
 loops           Fig. 5: Static, Static+UA, Static+OL, Adaptive over many loops (per-loop RMSE)
-mass_growth     Fig. 8: Adaptive on the circle, +25 g every 10 s (forward error per 10 s window)
+mass_growth     Fig. 8: Static, Adaptive (and with the input-gain lock) on the circle, +25 g every
+                10 s (forward error, RMSE and last-layer change per 10 s window)
 hyperparams     Tables VII-IX: batch size x learning rate, RMSE after 1, k and n loops (reduced grid)
 ==============  ===========================================================================
 
@@ -241,18 +242,42 @@ def run_loops(cfg: ExperimentConfig) -> list[dict]:
     return rows
 
 
+# Fig. 8 variants: (label, controller, options). "adaptive_gain_lock" is Adaptive with the SGD
+# input-gain lock (beyond the paper): without it the online learner drifts the model's
+# collective-thrust gain as it absorbs each added mass, which crashes Adaptive at +150 g
+# (docs/active_learning.md, "Mass growth").
+MASS_GROWTH_VARIANTS = (
+    ("static", "static", {}),
+    ("adaptive", "adaptive", {}),
+    ("adaptive_gain_lock", "adaptive", {"gain_lock": "collective"}),
+)
+
+
+def _window_means(r: FlightResult, values: np.ndarray, windows: int) -> list[float]:
+    """Mean of a per-step log ``values (T,)`` over each 10 s window (NaN where none is finite)."""
+    out = []
+    for i in range(windows):
+        v = values[(r.t >= 10 * i) & (r.t < 10 * (i + 1))]
+        v = v[np.isfinite(v)]
+        out.append(float(np.mean(v)) if v.size else float("nan"))
+    return out
+
+
 def run_mass_growth(cfg: ExperimentConfig) -> list[dict]:
-    names = _controllers(cfg, ("static", "adaptive"))
+    """Fig. 8: Static, Adaptive and Adaptive with the input-gain lock on the circle, +25 g every
+    10 s; per 10 s window: forward error, position RMSE and ``||theta - theta_0||``."""
+    variants = [v for v in MASS_GROWTH_VARIANTS if cfg.controllers is None or v[1] in cfg.controllers]
     model = _model(cfg, True)
     duration = cfg.duration or 70.0
     rows = []
-    for n in names:
-        r = _fly(cfg, model, controller=n, scenario="mass_growth", reference="circle", duration=duration)
+    for label, name, options in variants:
+        r = _fly(cfg, model, log_subdir=label, controller=name, scenario="mass_growth", reference="circle",
+                 duration=duration, options=options)
         windows = int(math.ceil(r.duration_s / 10.0))
-        masks = [(r.t >= 10 * i) & (r.t < 10 * (i + 1)) for i in range(windows)]
-        fe = [float(np.nanmean(r.forward_error[m])) for m in masks]
-        rmse = [r.window_rmse(10 * i, 10 * (i + 1)) for i in range(windows)]
-        rows.append(_row(r, forward_error_per_10s=fe, rmse_per_10s_m=rmse))
+        drift = r.extras.get("last_layer_change", np.full(len(r.t), np.nan))
+        rows.append(_row(r, variant=label, forward_error_per_10s=_window_means(r, r.forward_error, windows),
+                         rmse_per_10s_m=[r.window_rmse(10 * i, 10 * (i + 1)) for i in range(windows)],
+                         last_layer_change_per_10s=_window_means(r, drift, windows)))
     return rows
 
 
