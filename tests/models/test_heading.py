@@ -173,3 +173,11 @@ def test_model_file_keeps_the_frame(model, tmp_path):
     assert load_model(tmp_path / "w.npz").frame == "world"
     with pytest.raises(ValueError, match="frame"):
         dataclasses.replace(model, frame="body")
+
+
+def test_compiled_mpc_wrapper_equals_the_numpy_reference(model):
+    rng = np.random.default_rng(7)
+    x, u = random_states(rng, 20, tilt=1.2)
+    dyn = LearnedDynamics(model)
+    for got, want in zip(dyn.linearize(x, u), dyn.linearize_heading_numpy(x, u), strict=True):
+        np.testing.assert_allclose(got, want, atol=AGREE)

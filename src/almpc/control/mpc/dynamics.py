@@ -29,6 +29,7 @@ from almpc.systems import nominal
 from almpc.systems.state import NU, NX, P, Q, V, W
 from almpc.systems.vehicles import GRAVITY, Vehicle
 
+from . import heading_jacobians
 from .learned_jacobians import CompiledLearnedJacobians
 
 
@@ -228,11 +229,19 @@ class LearnedDynamics:
     def linearize(self, X, U, params=None):
         W_last, b_last = self.check_last_layer(params)
         if self.model.frame == "heading":  # x' = T_t^{-1} g(T_t x, u): almpc.models.heading
-            X_h, cs = heading.to_heading_frame(X)
+            X = np.ascontiguousarray(X, dtype=float)
+            X_h, cs = heading_jacobians.to_heading_frame(X)
             Xn_h, A_h, B_h = self._linearize_network(X_h, U, W_last, b_last)
-            Xn = heading.from_heading_frame(Xn_h, cs)
-            return (Xn, *heading.heading_linearization(X, Xn, cs, A_h, B_h))
+            return heading_jacobians.from_heading_frame(X, Xn_h, cs, A_h, B_h)
         return self._linearize_network(X, U, W_last, b_last)
+
+    def linearize_heading_numpy(self, X, U, params=None):
+        """The heading-frame wrapper of :meth:`linearize` in numpy (the compiled one's reference)."""
+        W_last, b_last = self.check_last_layer(params)
+        X_h, cs = heading.to_heading_frame(X)
+        Xn_h, A_h, B_h = self._linearize_network(X_h, U, W_last, b_last)
+        Xn = heading.from_heading_frame(Xn_h, cs)
+        return (Xn, *heading.heading_linearization(X, Xn, cs, A_h, B_h))
 
     def _linearize_network(self, X, U, W_last, b_last):
         """``X_next (M,13), A (M,13,13), B (M,13,4)`` of the network step in its own input frame
