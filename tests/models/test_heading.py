@@ -181,3 +181,18 @@ def test_compiled_mpc_wrapper_equals_the_numpy_reference(model):
     dyn = LearnedDynamics(model)
     for got, want in zip(dyn.linearize(x, u), dyn.linearize_heading_numpy(x, u), strict=True):
         np.testing.assert_allclose(got, want, atol=AGREE)
+
+
+def test_compiled_rotations_equal_the_numpy_ones():
+    from almpc.models import heading_kernels
+
+    rng = np.random.default_rng(8)
+    x, _ = random_states(rng, 10, tilt=1.3)
+    x_h, cs = heading.to_heading_frame(x)
+    np.testing.assert_allclose(heading_kernels.heading_twists(x), cs, atol=1e-15)
+    np.testing.assert_allclose(heading_kernels.rotate_states(x, cs, -1.0), x_h, atol=1e-15)
+    np.testing.assert_allclose(heading_kernels.rotate_states(x_h, cs, 1.0), x, atol=1e-15)
+    np.testing.assert_allclose(heading_kernels.state_in_heading_frame(x[0]), x_h[0], atol=1e-15)
+    prev_h, now_h = heading_kernels.transition_in_heading_frame(x[0], x[1])
+    np.testing.assert_allclose(prev_h, x_h[0], atol=1e-15)
+    np.testing.assert_allclose(now_h, heading.to_heading_frame(x[1], cs[0])[0], atol=1e-15)

@@ -61,6 +61,7 @@ import math
 import numba as nb
 import numpy as np
 
+from almpc.models.heading_kernels import state_in_heading_frame, transition_in_heading_frame
 from almpc.models.mlp import DiscreteTimeMLP, elu, elu_grad, network_input
 from almpc.systems.state import NX, Q, V, W
 
@@ -370,7 +371,8 @@ class SGDLastLayer:
         if not self.compiled:
             return gain_lock_basis(self.model, x, u, self.gain_lock)
         m = self.model
-        h = (network_input(m.to_network_frame(x), u) - m.input_mean) / m.input_std
+        x_n = x if m.frame == "world" else state_in_heading_frame(np.ascontiguousarray(x, dtype=float))
+        h = (network_input(x_n, u) - m.input_mean) / m.input_std
         return _lock_basis_compiled(h, self._lock_D, *self._hidden)
 
     def loss(self, phi, target) -> float:
@@ -395,9 +397,10 @@ class SGDLastLayer:
         lock = self._lock_basis(x_prev, u_prev)
         if self.compiled:
             m = self.model
-            self._target[slot] = _target_compiled(m.to_network_frame(x_prev),
-                                                  m.to_network_frame(x_now, reference=x_prev), y,
-                                                  m.output_mean, m.output_std, m.residual)
+            x_prev_n, x_now_n = ((x_prev, x_now) if m.frame == "world" else
+                                 transition_in_heading_frame(x_prev, x_now))
+            self._target[slot] = _target_compiled(x_prev_n, x_now_n, y, m.output_mean, m.output_std,
+                                                  m.residual)
             self._count += 1
             W0, b0 = m.last_layer
             _sgd_step_compiled(self._W, self._b, self._phi, self._target, self.num_buffered, self.lr,

@@ -22,6 +22,7 @@ import math
 import numba as nb
 import numpy as np
 
+from almpc.models.heading_kernels import heading_twists, rotate_states
 from almpc.models.mlp import DiscreteTimeMLP
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
@@ -141,43 +142,16 @@ def _next_states(X, phi, W_lastT, b_last, out_mean, out_std, dt, residual, trape
 
 
 @nb.njit(**_JIT)
-def _rotate_states(X, CS, sign):
-    """Rows of ``X (M, 13)`` rotated by the yaw of their twists ``CS (M, 2)`` (``sign`` -1: the
-    inverse), as :func:`almpc.models.heading.rotate_states`."""
-    out = X.copy()
-    for i in range(X.shape[0]):
-        c, s = CS[i, 0], sign * CS[i, 1]
-        cc, ss = c * c - s * s, 2.0 * c * s
-        for k in (0, 3):
-            out[i, k] = cc * X[i, k] - ss * X[i, k + 1]
-            out[i, k + 1] = ss * X[i, k] + cc * X[i, k + 1]
-        qw, qx, qy, qz = X[i, 6], X[i, 7], X[i, 8], X[i, 9]
-        out[i, 6], out[i, 7] = c * qw - s * qz, c * qx - s * qy
-        out[i, 8], out[i, 9] = c * qy + s * qx, c * qz + s * qw
-    return out
-
-
-@nb.njit(**_JIT)
-def _heading_twists(X):
-    """``(M, 2)`` twists ``(q_w, q_z) / n`` of the rows of ``X (M, 13)`` (almpc.models.heading)."""
-    CS = np.empty((X.shape[0], 2))
-    for i in range(X.shape[0]):
-        n = math.sqrt(X[i, 6] ** 2 + X[i, 9] ** 2)
-        CS[i, 0], CS[i, 1] = X[i, 6] / n, X[i, 9] / n
-    return CS
-
-
-@nb.njit(**_JIT)
 def _step_rows(X, u, in_mean, in_std, hidden_WT, hidden_b, W_lastT, b_last, out_mean, out_std, dt, residual,
                trapezoid, heading):
     """Features ``(M, H)`` and next states ``(M, 13)`` of the rows of ``X``; ``heading``: the model's
     ``frame == "heading"`` (each row stepped in its own heading frame)."""
     if heading:
-        CS = _heading_twists(X)
-        X_h = _rotate_states(X, CS, -1.0)
+        CS = heading_twists(X)
+        X_h = rotate_states(X, CS, -1.0)
         phi = _features(X_h, u, in_mean, in_std, hidden_WT, hidden_b)
         Y = _next_states(X_h, phi, W_lastT, b_last, out_mean, out_std, dt, residual, trapezoid)
-        return phi, _rotate_states(Y, CS, 1.0)
+        return phi, rotate_states(Y, CS, 1.0)
     phi = _features(X, u, in_mean, in_std, hidden_WT, hidden_b)
     return phi, _next_states(X, phi, W_lastT, b_last, out_mean, out_std, dt, residual, trapezoid)
 
