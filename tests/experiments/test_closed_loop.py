@@ -129,3 +129,14 @@ def test_seed_aggregation_means_stds_and_crash_counts():
     assert rows[0]["crashed"] == 1 and rows[0]["seeds"] == 2 and rows[0]["loop_rmse_m"] == [2.0, 3.0]
     assert rows[0]["crash_reasons"] == ["ground contact"]
     assert "2 ± 1" in markdown_mean_std(rows)
+
+
+def test_setup_options_override_the_learner_fields():
+    """``--options '{"learner": "rls"}'`` used to fail with a duplicate keyword (setup.learner)."""
+    from almpc.experiments.scenarios import FlightSetup, build
+    from almpc.learning.online import RLSLastLayer
+
+    controller, *_ = build(FlightSetup(controller="static_ol", options={"learner": "rls", "lr": 1e-3}))
+    assert isinstance(controller.learner, RLSLastLayer) and controller.options.lr == 1e-3
+    controller, *_ = build(FlightSetup(controller="static_ol", learner="rls"))
+    assert isinstance(controller.learner, RLSLastLayer)

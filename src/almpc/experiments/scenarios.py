@@ -76,8 +76,10 @@ def build(setup: FlightSetup, model=None):
     if spec.learned and model is None:
         model = load_learned_model(vehicle, setup.model_path)
     delay = scenario.estimate_delay_steps + scenario.command_delay_steps
-    extra = {"input_delay_steps": delay, "estimate_std": estimate_std_of(scenario), **setup.options}
-    options = ActiveLearningOptions(learner=setup.learner, lr=setup.lr, batch_size=setup.batch_size, **extra)
+    # setup.options (e.g. `--options '{"learner": "rls"}'`) override the setup's own learner fields
+    fields = {"learner": setup.learner, "lr": setup.lr, "batch_size": setup.batch_size,
+              "input_delay_steps": delay, "estimate_std": estimate_std_of(scenario), **setup.options}
+    options = ActiveLearningOptions(**fields)
     controller = make_controller(setup.controller, vehicle, ref, model=model, options=options,
                                  control_dt=setup.control_dt)
     plant = Plant(vehicle, scenario, control_dt=setup.control_dt)
