@@ -72,3 +72,13 @@ def test_table_counts_wins_against_static_and_against_the_control():
     assert "crashed 1/3" in lines[4]
     # ua: a, b beat static (c crashed); vs its control only b; the control beats static on a and c
     assert lines[-1] == ("| **beats** |  | 2/3 vs static, 1/3 vs ua_fixed_weights | 2/3 vs static |")
+
+
+def test_trajectories_flies_every_controller_on_every_test_trajectory(tmp_path, monkeypatch):
+    monkeypatch.setattr(paper, "TEST_SET", ("parabola",))
+    cfg = paper.ExperimentConfig(out=str(tmp_path), duration=0.2, seeds=1)
+    rows, md = paper.run_experiment("trajectories", cfg)
+    flown = [(r["reference"], r["controller"]) for r in rows]
+    assert flown == [("parabola", c) for c in paper.CONTROLLER_NAMES]
+    assert all(r["crashed"] == 0 and r["flown_s"] == pytest.approx(0.2) for r in rows)
+    assert md.exists() and "transposed" not in md.read_text()

@@ -3,7 +3,7 @@
     almpc experiment payload --out results/          # writes results/payload.md and .json
     almpc experiment ua_ablation --loops 2 --model my_model.npz --seeds 5   # + Table V summary
 
-Names: payload, mixed_props, wind, ua_ablation, loops, mass_growth, hyperparams (see
+Names: payload, mixed_props, wind, ua_ablation, loops, mass_growth, hyperparams, trajectories (see
 ``almpc.experiments.paper``). Flights are simulated at 100 Hz; expect seconds of wall time
 per simulated second on one core.
 """

@@ -121,6 +121,16 @@ def run_wind(cfg: ExperimentConfig) -> list[dict]:
     return _six_controllers(cfg, "wind_gust", "hover", cfg.duration or 30.0, altitude=0.5)
 
 
+def run_trajectories(cfg: ExperimentConfig) -> list[dict]:
+    """Tables II-III: the six controllers on each of the six test trajectories (default scenario,
+    the ramp + ``loops`` loops, 1 by default)."""
+    loops = cfg.loops or 1
+    rows = []
+    for reference in TEST_SET:
+        rows += _six_controllers(cfg, "default", reference, cfg.duration or _loop_duration(reference, loops))
+    return rows
+
+
 def _loop_duration(reference: str, loops: int) -> float:
     from almpc.control.references import get_reference
 
@@ -305,6 +315,7 @@ def run_hyperparams(cfg: ExperimentConfig, batch_sizes=(10, 20, 40),
 EXPERIMENTS = {
     "payload": run_payload, "mixed_props": run_mixed_props, "wind": run_wind, "ua_ablation": run_ua_ablation,
     "loops": run_loops, "mass_growth": run_mass_growth, "hyperparams": run_hyperparams,
+    "trajectories": run_trajectories,
 }
 EXPERIMENT_NAMES = tuple(EXPERIMENTS)
 # Extra markdown of an experiment's aggregated rows, after its mean ± std table.
