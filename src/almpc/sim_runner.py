@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from almpc import closed_loop
 from almpc.control.flatness import FlatnessPlanner
 from almpc.control.references import Reference
 from almpc.io import atomic_path
@@ -249,12 +250,25 @@ def initial_state(ref: Reference) -> np.ndarray:
 
 def run_closed_loop(plant, controller, ref: Reference, *, duration: float, log: SimLog,
                     vehicle: Vehicle | None = None, x0=None, augment=None,
-                    progress: Callable[[int], None] | None = None, stop_on_ground: bool = True) -> SimLog:
+                    progress: Callable[[int], None] | None = None, stop_on_ground: bool = True,
+                    report_applied_input: bool = False) -> SimLog:
     """Fly ``controller`` on ``plant`` for ``duration`` [s] from hover at the reference's start.
 
-    Appends one row per control step to ``log`` as it goes, so a failure midway leaves the
-    rows so far in ``log``. ``progress(steps_done)`` is called every step if given. Stops early
-    (returns) if the true vehicle goes below z = 0 (``stop_on_ground``).
+    The step itself is :func:`almpc.closed_loop.fly_steps` (shared with ``almpc fly``); what is
+    particular to this runner:
+
+    - ``x0`` default: hover at ``ref.initial_position()`` (:func:`initial_state`);
+    - one :class:`SimLog` row per step, appended *after* the plant step, so ``applied``/``rotor``
+      are that step's ``plant.info`` and a failure midway leaves the rows so far in ``log``;
+      ``ref_*``/``uref*`` from the flatness planner of ``vehicle`` (default ``plant.vehicle``);
+    - ``augment`` is passed to ``plant.step`` as given (None: no hook);
+    - the controller's ``observe_applied_input`` is not called unless ``report_applied_input``
+      (the learned controllers then fall back to their sent input, see docs/active_learning.md;
+      ``almpc fly`` reports it; kept off so ``almpc sim``/``demo`` logs stay as they were);
+    - stops early (returns) when the true vehicle goes below z = 0 (``stop_on_ground``); no
+      other crash check (non-finite or far-off states are logged, not stopped on).
+
+    ``progress(steps_done)`` is called every step if given, the stopping step included.
     """
     if not (np.isfinite(duration) and duration > 0):
         raise ValueError(f"duration: expected > 0 s, got {duration}")
@@ -262,21 +276,18 @@ def run_closed_loop(plant, controller, ref: Reference, *, duration: float, log: 
     planner = FlatnessPlanner(vehicle)
     x0 = initial_state(ref) if x0 is None else np.asarray(x0, dtype=float)
     steps = int(round(duration / plant.control_dt))
-    times = np.arange(steps) * plant.control_dt
-    x_ref_all, u_ref_all = planner.plan(ref, times)
-    x_est = plant.reset(x0)
-    controller.reset(x_est)
-    for k in range(steps):
-        t = float(times[k])
-        x_true = plant.true_state
-        command = controller.step(t, x_est)
-        x_next_est = plant.step(command, augment=augment)
-        log.append(t, x_true, x_est, x_ref_all[k], u_ref_all[k], command, plant.info)
-        x_est = x_next_est
+    x_ref_all, u_ref_all = planner.plan(ref, np.arange(steps) * plant.control_dt)
+
+    def record(step: closed_loop.Step) -> None:
+        log.append(step.t, step.x_true, step.x_est, x_ref_all[step.k], u_ref_all[step.k], step.command,
+                   plant.info)
         if progress is not None:
-            progress(k + 1)
-        if stop_on_ground and plant.ground_contact:
-            break
+            progress(step.k + 1)
+
+    closed_loop.fly_steps(plant, controller, x0, steps, augment=augment,
+                          report_applied_input=report_applied_input,
+                          stop=closed_loop.stop_on_ground_contact(plant) if stop_on_ground else None,
+                          on_step=record)
     return log
 
 

@@ -3,11 +3,13 @@
     result = run(controller, plant, ref, duration=20.0, out="runs/adaptive_payload")
     result.position_rmse_m, result.crashed, result.summary()
 
-Each control period: ``command = controller.step(t, x_est)``; ``x_est = plant.step(command,
-augment=controller.augment)``. Logged per step (arrays with a leading time axis ``T``):
-time, true state, estimate, desired state, command thrusts (the MPC's ``u0``), the plant's actual
-rotor thrusts, forward error, the UT covariance's diagonal, the state weights and the step's
-timings (prediction, update, unscented, mpc, total) [s].
+Each control period (the loop itself: :func:`almpc.closed_loop.fly_steps`, shared with
+``almpc sim``): ``command = controller.step(t, x_est)``; ``x_est = plant.step(command,
+augment=controller.augment)``; ``controller.observe_applied_input(plant.info["commanded_thrusts"])``.
+Logged per step (arrays with a leading time axis ``T``): time, true state, estimate, desired
+state, command thrusts (the MPC's ``u0``), the plant's actual rotor thrusts, forward error, the UT
+covariance's diagonal, the state weights and the step's timings (prediction, update, unscented,
+mpc, total) [s].
 
 Metrics (paper, Sec. V): the position error ``e_t = p_t - p_des,t`` of the *true* state;
 ``RMSE_t = sqrt(|e_t|^2 / 3)`` per step (the paper's formula over the 3 components) and
@@ -25,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+# CrashLimits lives with the stepping loop (almpc.closed_loop) and is re-exported here
+from almpc.closed_loop import CrashLimits, fly_steps, stop_on_crash
 from almpc.systems.state import NDX, NX, P
 
 TIMING_KEYS = ("prediction", "update", "unscented", "mpc", "total")
@@ -33,26 +37,6 @@ TIMING_KEYS = ("prediction", "update", "unscented", "mpc", "total")
 # iterations (0: unconstrained pass held), MPC status ok (1/0), and the plan's state one interval ahead.
 EXTRA_WIDTHS = {"forward_error_tangent": NDX, "last_layer_change": 0, "qp_iterations": 0, "mpc_ok": 0,
                 "x_plan_next": NX}
-
-
-@dataclasses.dataclass(frozen=True)
-class CrashLimits:
-    """When a flight counts as crashed.
-
-    Attributes:
-        max_position_error: [m] distance from the reference position.
-        bounds: [m] half-width of the allowed box around the origin (|x|, |y| and z).
-        ground_grace: [s] ground contact is ignored before this time (take-off from the floor).
-    """
-
-    max_position_error: float = 3.0
-    bounds: float = 20.0
-    ground_grace: float = 0.0
-
-    def __post_init__(self):
-        if not self.max_position_error > 0 or not self.bounds > 0 or not self.ground_grace >= 0:
-            raise ValueError(f"CrashLimits: expected max_position_error > 0, bounds > 0, ground_grace >= 0; "
-                             f"got {self}")
 
 
 @dataclasses.dataclass(eq=False)
@@ -166,18 +150,6 @@ class _Log:
         return FlightResult(**arrays, timings=timings, extras=extras, **meta)
 
 
-def _crash_reason(plant, x_true, x_des, t, limits: CrashLimits) -> str:
-    if not np.all(np.isfinite(x_true)):
-        return "non-finite state"
-    if np.linalg.norm(x_true[P] - x_des[P]) > limits.max_position_error:
-        return f"more than {limits.max_position_error} m from the reference"
-    if np.any(np.abs(x_true[P]) > limits.bounds):
-        return f"outside the {limits.bounds} m box"
-    if t >= limits.ground_grace and bool(np.any(plant.ground_contact)):
-        return "ground contact"
-    return ""
-
-
 def initial_state(vehicle, ref) -> np.ndarray:
     """The reference's state at ``t = 0`` (hover at its start point)."""
     from almpc.control.flatness import FlatnessPlanner
@@ -190,6 +162,12 @@ def run(controller, plant, ref, duration: float, *, x0=None, limits: CrashLimits
         out=None, labels: dict | None = None, progress=None) -> FlightResult:
     """Fly ``controller`` on ``plant`` along ``ref`` for ``duration`` [s].
 
+    The step itself is :func:`almpc.closed_loop.fly_steps` (shared with ``almpc sim``); what is
+    particular to this runner: ``x0`` defaults to the planned state at t = 0; each step is logged
+    *before* the plant step (the controller's ``diagnostics`` of the step, ``rotor_thrusts`` from
+    ``plant.info`` of the previous step); the controller's own ``augment`` goes to ``plant.step``
+    and its ``observe_applied_input`` is called; the run stops at the first crash of ``limits``.
+
     Args:
         controller: a :class:`almpc.control.base.Controller`; its optional ``augment`` attribute is
             passed to ``plant.step`` (L1), its optional ``diagnostics`` dict is logged, and its
@@ -201,7 +179,7 @@ def run(controller, plant, ref, duration: float, *, x0=None, limits: CrashLimits
         x0: initial true state ``(13,)``; default: the reference's state at t = 0.
         limits: crash limits. out: write ``<out>.npz`` (also when the run raises).
         labels: ``controller``, ``scenario``, ``reference`` names for the log.
-        progress: optional ``callable(step, steps)``.
+        progress: optional ``callable(step, steps)``, after each step that did not crash.
     """
     from almpc.control.flatness import FlatnessPlanner
 
@@ -222,23 +200,12 @@ def run(controller, plant, ref, duration: float, *, x0=None, limits: CrashLimits
                 control_dt=float(plant.control_dt))
     result = None
     try:
-        x_est = plant.reset(x0)
-        controller.reset(x_est)
-        augment = getattr(controller, "augment", None)
-        report_input = getattr(controller, "observe_applied_input", None)
-        for k in range(steps):
-            t = float(plant.time)
-            command = controller.step(t, x_est)
-            _log_step(log, controller, plant, t, x_est, x_des_all[k], command)
-            x_est = plant.step(command, augment=augment)
-            if report_input is not None:
-                report_input(np.asarray(plant.info["commanded_thrusts"], float))
-            x_des_next = x_des_all[min(k + 1, steps - 1)]
-            crash = _crash_reason(plant, np.asarray(plant.true_state), x_des_next, t, limits)
-            if crash:
-                break
-            if progress is not None:
-                progress(k, steps)
+        outcome = fly_steps(plant, controller, x0, steps, report_applied_input=True,
+                            stop=stop_on_crash(plant, x_des_all, limits),
+                            on_command=lambda s: _log_step(log, controller, plant, s.t, s.x_est,
+                                                           x_des_all[s.k], s.command, s.x_true),
+                            progress=progress)
+        crash = outcome.stop_reason
     finally:
         result = log.result(crashed=bool(crash), crash_reason=crash, **meta)
         if out is not None:
@@ -246,12 +213,12 @@ def run(controller, plant, ref, duration: float, *, x0=None, limits: CrashLimits
     return result
 
 
-def _log_step(log: _Log, controller, plant, t, x_est, x_des, command) -> None:
+def _log_step(log: _Log, controller, plant, t, x_est, x_des, command, x_true) -> None:
     diag = getattr(controller, "diagnostics", None) or {}
     u_cmd = diag.get("u0", getattr(command, "thrusts", np.full(4, np.nan)))
     sigma = diag.get("Sigma")
     weights = diag.get("state_weights")
-    log.append(t=t, x_true=np.array(plant.true_state, float), x_est=np.array(x_est, float), x_des=x_des,
+    log.append(t=t, x_true=x_true, x_est=np.array(x_est, float), x_des=x_des,
                u_cmd=np.asarray(u_cmd, float), rotor_thrusts=np.asarray(plant.info["rotor_thrusts"], float),
                forward_error=float(diag.get("forward_error", np.nan)),
                sigma_diag=np.full(NDX, np.nan) if sigma is None else np.diag(sigma),
