@@ -261,7 +261,9 @@ def run_closed_loop(plant, controller, ref: Reference, *, duration: float, log: 
     - one :class:`SimLog` row per step, appended *after* the plant step, so ``applied``/``rotor``
       are that step's ``plant.info`` and a failure midway leaves the rows so far in ``log``;
       ``ref_*``/``uref*`` from the flatness planner of ``vehicle`` (default ``plant.vehicle``);
-    - ``augment`` is passed to ``plant.step`` as given (None: no hook);
+    - ``augment`` is passed to ``plant.step``; None (default): the controller's own ``augment``
+      attribute, as in ``almpc fly`` (the L1 hook of ``nominal_l1``; the geometric controllers
+      have none);
     - the controller's ``observe_applied_input`` is not called unless ``report_applied_input``
       (the learned controllers then fall back to their sent input, see docs/active_learning.md;
       ``almpc fly`` reports it; kept off so ``almpc sim``/``demo`` logs stay as they were);
@@ -284,6 +286,7 @@ def run_closed_loop(plant, controller, ref: Reference, *, duration: float, log: 
         if progress is not None:
             progress(step.k + 1)
 
+    augment = closed_loop.CONTROLLER_AUGMENT if augment is None else augment
     closed_loop.fly_steps(plant, controller, x0, steps, augment=augment,
                           report_applied_input=report_applied_input,
                           stop=closed_loop.stop_on_ground_contact(plant) if stop_on_ground else None,

@@ -54,7 +54,7 @@ def test_both_entry_points_fly_the_same_steps():
     delayed, so any difference in the step would show."""
     ref, plant, ctrl = _setup()
     x0 = initial_state(V, ref)
-    log = sr.run_closed_loop(plant, ctrl, ref, duration=1.0, log=sr.SimLog(), x0=x0, augment=ctrl.augment,
+    log = sr.run_closed_loop(plant, ctrl, ref, duration=1.0, log=sr.SimLog(), x0=x0,
                              report_applied_input=True)
     observed_sim = np.array(ctrl.observed)
     ref, plant, ctrl = _setup()
@@ -74,11 +74,12 @@ def test_both_entry_points_fly_the_same_steps():
     np.testing.assert_array_equal(rotor[:-1], r.rotor_thrusts[1:])
 
 
-def test_sim_runner_defaults_pass_no_hooks():
-    """``almpc sim``'s runner: no applied-input report, no augment unless given (documented)."""
+def test_sim_runner_uses_the_controllers_augment_but_reports_no_applied_input():
+    """``almpc sim``'s runner: the controller's augment (e.g. nominal_l1's L1) as in ``almpc fly``,
+    but no applied-input report unless asked (documented)."""
     ref, plant, ctrl = _setup()
     sr.run_closed_loop(plant, ctrl, ref, duration=0.2, log=sr.SimLog())
-    assert ctrl.observed == [] and ctrl.augment_calls == 0
+    assert ctrl.observed == [] and ctrl.augment_calls > 0
     ref, plant, ctrl = _setup()
     run(ctrl, plant, ref, 0.2)
     assert len(ctrl.observed) == 20 and ctrl.augment_calls > 0
