@@ -3,8 +3,9 @@
 The same mathematics as :func:`almpc.models.heading.to_heading_frame` and
 :func:`almpc.models.heading.heading_linearization` (tested equal to 1e-12), written as loops over
 the block structure of ``T_t^{-1} = blockdiag(R, R, L(t), I)``: ``R`` rotates only the x-y pair
-of a 3-vector and ``L(t)`` is the 4 x 4 left product with ``t = [c, 0, 0, s]``. The numpy version
-spends ~0.5 ms on 20 stages in small-array overhead; this one a few microseconds.
+of a 3-vector and ``L(t)`` is the 4 x 4 left product with ``t = [c, 0, 0, s]`` (the states
+themselves are rotated by :mod:`almpc.models.heading_kernels`). The numpy version spends ~0.5 ms
+on 20 stages in small-array overhead; this one a few microseconds.
 
     X_h, CS = to_heading_frame(X)                          # (M, 13), (M, 2)
     X_next, A, B = from_heading_frame(X, X_next_h, CS, A_h, B_h)
@@ -12,10 +13,10 @@ spends ~0.5 ms on 20 stages in small-array overhead; this one a few microseconds
 
 from __future__ import annotations
 
-import math
-
 import numba as nb
 import numpy as np
+
+from almpc.models.heading_kernels import heading_twists, rotate_states
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 
@@ -55,18 +56,10 @@ def _yaw_generator(x, g):
     g[6], g[7], g[8], g[9] = -0.5 * x[9], -0.5 * x[8], 0.5 * x[7], 0.5 * x[6]
 
 
-@nb.njit(**_JIT)
 def to_heading_frame(X):
     """``(X_h (M, 13), CS (M, 2))``: each state in its own heading frame, and its twist ``(c, s)``."""
-    M = X.shape[0]
-    CS = np.empty((M, 2))
-    X_h = np.empty_like(X)
-    for m in range(M):
-        n = math.sqrt(X[m, 6] ** 2 + X[m, 9] ** 2)
-        c, s = X[m, 6] / n, X[m, 9] / n
-        CS[m, 0], CS[m, 1] = c, s
-        _rotate_rows(X[m].reshape(13, 1), c, -s, X_h[m].reshape(13, 1))
-    return X_h, CS
+    CS = heading_twists(X)
+    return rotate_states(X, CS, -1.0), CS
 
 
 @nb.njit(**_JIT)
@@ -76,14 +69,13 @@ def from_heading_frame(X, X_next_h, CS, A_h, B_h):
     ``A = A_w + (G(x') - A_w G(x)) dpsi/dx^T`` with ``A_w = T^{-1} A_h T`` (almpc.models.heading).
     """
     M = X.shape[0]
-    X_next = np.empty_like(X_next_h)
+    X_next = rotate_states(X_next_h, CS, 1.0)
     A = np.empty_like(A_h)
     B = np.empty_like(B_h)
     tmp = np.empty((13, 13))
     g, gn = np.empty(13), np.empty(13)
     for m in range(M):
         c, s = CS[m, 0], CS[m, 1]
-        _rotate_rows(X_next_h[m].reshape(13, 1), c, s, X_next[m].reshape(13, 1))
         _rotate_rows(A_h[m], c, s, tmp)
         _rotate_columns(tmp, c, s, A[m])
         _rotate_rows(B_h[m], c, s, B[m])
