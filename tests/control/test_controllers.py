@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_limits
 
 from almpc.control.controllers import (
     CONTROLLER_NAMES,
@@ -19,22 +18,7 @@ from almpc.learning.online import forward_error
 from almpc.models.factory import random_discrete_mlp
 from almpc.systems.vehicles import PAPER_QUADROTOR
 
-
-@pytest.fixture(autouse=True)
-def single_blas_thread():
-    # The compiled HPIPM path and a multi-threaded OpenBLAS do not mix (see docs/active_learning.md).
-    with threadpool_limits(1):
-        yield
-
-
-@pytest.fixture(scope="module")
-def model():
-    return random_discrete_mlp(np.random.default_rng(0), hidden_sizes=(16, 16), last_scale=0.1)
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return get_reference("hover", vehicle=PAPER_QUADROTOR)
+pytestmark = pytest.mark.usefixtures("single_blas_thread")
 
 
 def hover_state(ref):

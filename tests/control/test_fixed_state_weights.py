@@ -5,30 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_limits
 
 from almpc.control.controllers import ActiveLearningOptions, make_controller
 from almpc.control.mpc import MPCConfig
-from almpc.control.references import get_reference
 from almpc.experiments.scenarios import FlightSetup, fly
-from almpc.models.factory import random_discrete_mlp
 from almpc.systems.vehicles import PAPER_QUADROTOR
 
-
-@pytest.fixture(autouse=True)
-def single_blas_thread():
-    with threadpool_limits(1):
-        yield
-
-
-@pytest.fixture(scope="module")
-def model():
-    return random_discrete_mlp(np.random.default_rng(0), hidden_sizes=(16, 16), last_scale=0.1)
-
-
-@pytest.fixture(scope="module")
-def ref():
-    return get_reference("hover", vehicle=PAPER_QUADROTOR)
+pytestmark = pytest.mark.usefixtures("single_blas_thread")
 
 
 @pytest.mark.parametrize("bad", [(1.0,) * 12, (1.0,) * 14, (1.0,) * 12 + (-1.0,), (1.0,) * 12 + (np.nan,),

@@ -6,18 +6,11 @@ import json
 
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_limits
 
 from almpc.control.references import get_reference
 from almpc.experiments.closed_loop import CrashLimits, FlightResult, run
 from almpc.sim import Plant, RotorThrusts, get_scenario
 from almpc.systems.vehicles import PAPER_QUADROTOR
-
-
-@pytest.fixture(autouse=True)
-def single_blas_thread():
-    with threadpool_limits(1):
-        yield
 
 
 class ConstantThrust:

@@ -2,16 +2,7 @@
 
 from __future__ import annotations
 
-import pytest
-from threadpoolctl import threadpool_limits
-
 from almpc.experiments import paper
-
-
-@pytest.fixture(autouse=True)
-def single_blas_thread():
-    with threadpool_limits(1):
-        yield
 
 
 def test_mass_growth_flies_static_adaptive_and_adaptive_with_the_gain_lock(tmp_path, monkeypatch):

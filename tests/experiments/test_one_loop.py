@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_limits
 
 from almpc import closed_loop as loop
 from almpc import sim_runner as sr
@@ -14,12 +13,6 @@ from almpc.control.references import get_reference
 from almpc.experiments.closed_loop import CrashLimits, initial_state, run
 from almpc.sim import RotorThrusts
 from almpc.systems.vehicles import PAPER_QUADROTOR as V
-
-
-@pytest.fixture(autouse=True)
-def single_blas_thread():
-    with threadpool_limits(1):
-        yield
 
 
 class Hooked(GeometricController):

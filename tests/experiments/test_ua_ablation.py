@@ -7,15 +7,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_limits
 
 from almpc.experiments import paper
-
-
-@pytest.fixture(autouse=True)
-def single_blas_thread():
-    with threadpool_limits(1):
-        yield
 
 
 def _log(path) -> dict:
