@@ -27,19 +27,30 @@ def heading_twists(X):
 
 
 @nb.njit(**_JIT)
+def rotate_vector(x, c, s, out):
+    """``out = T^{-1} x`` for one state-like vector ``x (13,)`` (any stride) and the twist
+    ``[c, 0, 0, s]``: the x-y pairs of ``p`` and ``v`` rotated by the yaw, ``q`` left-multiplied by
+    the twist, the rest copied (``s -> -s``: the inverse)."""
+    cc, ss = c * c - s * s, 2.0 * c * s
+    for k in (0, 3):
+        a, b = x[k], x[k + 1]
+        out[k] = cc * a - ss * b
+        out[k + 1] = ss * a + cc * b
+        out[k + 2] = x[k + 2]
+    qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+    out[6], out[7] = c * qw - s * qz, c * qx - s * qy
+    out[8], out[9] = c * qy + s * qx, c * qz + s * qw
+    for k in range(10, 13):
+        out[k] = x[k]
+
+
+@nb.njit(**_JIT)
 def rotate_states(X, CS, sign):
     """Rows of ``X (M, 13)`` rotated by the yaw of the twists ``CS (M, 2)``; ``sign = -1``: by the
     inverse (into the heading frame), ``+1``: back to the world frame."""
-    out = X.copy()
+    out = np.empty_like(X)
     for i in range(X.shape[0]):
-        c, s = CS[i, 0], sign * CS[i, 1]
-        cc, ss = c * c - s * s, 2.0 * c * s
-        for k in (0, 3):
-            out[i, k] = cc * X[i, k] - ss * X[i, k + 1]
-            out[i, k + 1] = ss * X[i, k] + cc * X[i, k + 1]
-        qw, qx, qy, qz = X[i, 6], X[i, 7], X[i, 8], X[i, 9]
-        out[i, 6], out[i, 7] = c * qw - s * qz, c * qx - s * qy
-        out[i, 8], out[i, 9] = c * qy + s * qx, c * qz + s * qw
+        rotate_vector(X[i], CS[i, 0], sign * CS[i, 1], out[i])
     return out
 
 

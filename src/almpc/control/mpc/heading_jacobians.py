@@ -16,28 +16,16 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from almpc.models.heading_kernels import heading_twists, rotate_states
+from almpc.models.heading_kernels import heading_twists, rotate_states, rotate_vector
 
 _JIT = dict(cache=True, nogil=True, error_model="numpy")
 
 
 @nb.njit(**_JIT)
 def _rotate_rows(M, c, s, out):
-    """``out = T^{-1} M`` for ``M (13, n)`` and the twist ``[c, 0, 0, s]`` (``s -> -s``: ``T M``)."""
-    cc, ss = c * c - s * s, 2.0 * c * s
+    """``out = T^{-1} M`` for ``M (13, n)`` and the twist ``[c, 0, 0, s]``: each column rotated."""
     for j in range(M.shape[1]):
-        for k in (0, 3):
-            a, b = M[k, j], M[k + 1, j]
-            out[k, j] = cc * a - ss * b
-            out[k + 1, j] = ss * a + cc * b
-            out[k + 2, j] = M[k + 2, j]
-        qw, qx, qy, qz = M[6, j], M[7, j], M[8, j], M[9, j]
-        out[6, j] = c * qw - s * qz
-        out[7, j] = c * qx - s * qy
-        out[8, j] = c * qy + s * qx
-        out[9, j] = c * qz + s * qw
-        for k in range(10, 13):
-            out[k, j] = M[k, j]
+        rotate_vector(M[:, j], c, s, out[:, j])
 
 
 @nb.njit(**_JIT)
