@@ -25,7 +25,7 @@ import numpy as np
 from almpc.geometry import quaternion as qt
 from almpc.systems.state import Q, V, W
 
-from .mlp import elu, network_input, rollout, validate_network_fields
+from .mlp import NetworkFields, network_forward, rollout, validate_network_fields
 
 NA = 6  # network output [v_dot, w_dot]
 
@@ -54,7 +54,7 @@ def continuous_step(accelerations: Callable, x, u, dt: float) -> np.ndarray:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class ContinuousTimeMLP:
+class ContinuousTimeMLP(NetworkFields):
     """Weights and normalisation of the continuous-time baseline, with a numpy forward pass.
 
     Attributes:
@@ -64,13 +64,6 @@ class ContinuousTimeMLP:
         dt: discretisation step [s]. input_kind: "thrust" or "pwm". vehicle: vehicle name.
     """
 
-    weights: tuple
-    biases: tuple
-    input_mean: np.ndarray
-    input_std: np.ndarray
-    output_mean: np.ndarray
-    output_std: np.ndarray
-    dt: float
     input_kind: str = "thrust"
     vehicle: str = ""
     input_map: object = None  # see DiscreteTimeMLP.input_map
@@ -78,16 +71,9 @@ class ContinuousTimeMLP:
     def __post_init__(self):
         validate_network_fields(self, NA)
 
-    @property
-    def hidden_sizes(self) -> tuple[int, ...]:
-        return tuple(w.shape[0] for w in self.weights[:-1])
-
     def accelerations(self, x, u) -> np.ndarray:
         """``[v_dot_W, w_dot_B] (..., 6)`` from ``x (..., 13)``, ``u (..., 4)``."""
-        h = (network_input(x, u) - self.input_mean) / self.input_std
-        for w, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
-            h = elu(h @ w.T + b)
-        return (h @ self.weights[-1].T + self.biases[-1]) * self.output_std + self.output_mean
+        return network_forward(self, x, u)
 
     def derivative(self, x, u) -> np.ndarray:
         """``x' (..., 13)``: kinematics plus the network's accelerations."""

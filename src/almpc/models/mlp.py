@@ -126,7 +126,37 @@ def validate_network_fields(model, n_out: int) -> None:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class DiscreteTimeMLP:
+class NetworkFields:
+    """The fields every MLP model here starts with, in this order (positional construction relies on
+    it): ``weights [W_1 .. W_L]`` (``W_i (out_i, in_i)``, ``W_1 (H_1, 14)``), ``biases [b_1 .. b_L]``,
+    ``input_mean``, ``input_std (14,)``, ``output_mean``, ``output_std`` (the output width) and the
+    model step ``dt`` [s]. Subclasses add their own fields and check all of them
+    (:func:`validate_network_fields`)."""
+
+    weights: tuple
+    biases: tuple
+    input_mean: np.ndarray
+    input_std: np.ndarray
+    output_mean: np.ndarray
+    output_std: np.ndarray
+    dt: float
+
+    @property
+    def hidden_sizes(self) -> tuple[int, ...]:
+        return tuple(w.shape[0] for w in self.weights[:-1])
+
+
+def network_forward(model: NetworkFields, x, u) -> np.ndarray:
+    """The whole network on ``z(x, u)``, de-normalised: ``(W_L phi + b_L) * output_std + output_mean``
+    ``(..., n_out)`` from ``x (..., 13)``, ``u (..., 4)`` (the state as given: no heading frame)."""
+    h = (network_input(x, u) - model.input_mean) / model.input_std
+    for w, b in zip(model.weights[:-1], model.biases[:-1], strict=True):
+        h = elu(h @ w.T + b)
+    return (h @ model.weights[-1].T + model.biases[-1]) * model.output_std + model.output_mean
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DiscreteTimeMLP(NetworkFields):
     """Weights and normalisation of the discrete-time model, with a numpy forward pass.
 
     Attributes:
@@ -145,13 +175,6 @@ class DiscreteTimeMLP:
             this thrust-input model's inputs (the evaluation applies it; the MPC sends thrusts).
     """
 
-    weights: tuple
-    biases: tuple
-    input_mean: np.ndarray
-    input_std: np.ndarray
-    output_mean: np.ndarray
-    output_std: np.ndarray
-    dt: float
     residual: bool = True
     input_kind: str = "thrust"
     vehicle: str = ""
@@ -171,10 +194,6 @@ class DiscreteTimeMLP:
                              f"got {self.position_update!r}")
 
     # --- structure ----------------------------------------------------------------------------
-    @property
-    def hidden_sizes(self) -> tuple[int, ...]:
-        return tuple(w.shape[0] for w in self.weights[:-1])
-
     @property
     def feature_dim(self) -> int:
         return self.weights[-1].shape[1]

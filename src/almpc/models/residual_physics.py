@@ -31,7 +31,7 @@ import numpy as np
 from almpc.systems.nominal import rk4_step
 from almpc.systems.state import P, Q, V, W
 
-from .mlp import NY, elu, network_input, rollout, validate_network_fields
+from .mlp import NY, NetworkFields, network_forward, rollout, validate_network_fields
 
 PHYSICS = "nominal_rk4"  # the header's name of the physics model
 
@@ -71,7 +71,7 @@ def residual_targets(x_now, u_now, x_next, dt: float, vehicle, input_kind: str) 
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class ResidualPhysicsMLP:
+class ResidualPhysicsMLP(NetworkFields):
     """Weights and normalisation of the residual network, the physics model named by ``vehicle``.
 
     Attributes:
@@ -81,13 +81,6 @@ class ResidualPhysicsMLP:
             parameters (mass, inertia, allocation, PWM map) the physics model uses.
     """
 
-    weights: tuple
-    biases: tuple
-    input_mean: np.ndarray
-    input_std: np.ndarray
-    output_mean: np.ndarray
-    output_std: np.ndarray
-    dt: float
     input_kind: str = "thrust"
     vehicle: str = "paper250"
     input_map: object = None  # see DiscreteTimeMLP.input_map
@@ -102,16 +95,9 @@ class ResidualPhysicsMLP:
 
         return get_vehicle(self.vehicle)
 
-    @property
-    def hidden_sizes(self) -> tuple[int, ...]:
-        return tuple(w.shape[0] for w in self.weights[:-1])
-
     def residual(self, x, u) -> np.ndarray:
         """The de-normalised network output ``o (..., 10)``."""
-        h = (network_input(x, u) - self.input_mean) / self.input_std
-        for w, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
-            h = elu(h @ w.T + b)
-        return (h @ self.weights[-1].T + self.biases[-1]) * self.output_std + self.output_mean
+        return network_forward(self, x, u)
 
     def physics_step(self, x, u) -> np.ndarray:
         return physics_next_state(x, u, self.dt, self.physics_vehicle, self.input_kind)
