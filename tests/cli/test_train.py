@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from almpc.cli import main
 from almpc.data.flightlog import write_dataset
@@ -13,20 +12,12 @@ from almpc.learning.synthetic import synthetic_flights
 from almpc.models.files import load_model, read_header
 from almpc.systems.vehicles import PAPER_QUADROTOR
 
+pytestmark = pytest.mark.usefixtures("restore_torch_threads")
+
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    flights = synthetic_flights(PAPER_QUADROTOR, np.random.default_rng(0), n_flights=4, duration=3.0, dt=0.01)
-    path = tmp_path_factory.mktemp("data") / "synthetic.parquet"
-    write_dataset(path, flights, dt=0.01, seed=0, command="test")
-    return path
-
-
-@pytest.fixture(autouse=True)
-def restore_threads():
-    previous = torch.get_num_threads()
-    yield
-    torch.set_num_threads(previous)
+def dataset(synthetic_dataset):
+    return synthetic_dataset(n_flights=4, duration=3.0)
 
 
 def test_train_writes_a_model_with_provenance(dataset, tmp_path, capsys):

@@ -2,32 +2,19 @@
 
 import json
 
-import numpy as np
 import pytest
-import torch
 
 from almpc.cli import main
 from almpc.cli import train as train_cli
-from almpc.data.flightlog import write_dataset
 from almpc.learning import offline
-from almpc.learning.synthetic import synthetic_flights
 from almpc.models.files import load_model, read_header
-from almpc.systems.vehicles import PAPER_QUADROTOR
+
+pytestmark = pytest.mark.usefixtures("restore_torch_threads")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    flights = synthetic_flights(PAPER_QUADROTOR, np.random.default_rng(0), n_flights=3, duration=2.0, dt=0.01)
-    path = tmp_path_factory.mktemp("data") / "synthetic.parquet"
-    write_dataset(path, flights, dt=0.01, seed=0, command="test")
-    return path
-
-
-@pytest.fixture(autouse=True)
-def restore_threads():
-    previous = torch.get_num_threads()
-    yield
-    torch.set_num_threads(previous)
+def dataset(synthetic_dataset):
+    return synthetic_dataset(n_flights=3, duration=2.0)
 
 
 def test_kinds_match_the_trainer():
