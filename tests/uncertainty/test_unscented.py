@@ -9,18 +9,15 @@ import pytest
 
 from almpc.geometry import quaternion as qt
 from almpc.models.mlp import DiscreteTimeMLP
-from almpc.systems.state import DTHETA, DV, DW, P, Q, V, W, make_state, state_boxminus
+from almpc.systems.state import Q, make_state, state_boxminus
 from almpc.uncertainty.unscented import UnscentedTransform, euclidean
+
+from .ut_cases import mean_tolerance, random_state, tangent_linear_map
 
 
 def random_spd(rng, n, scale=1.0):
     A = rng.standard_normal((n, n))
     return scale * (A @ A.T / n + 0.1 * np.eye(n))
-
-
-def random_state(rng):
-    return make_state(rng.standard_normal(3), rng.standard_normal(3), qt.normalize(rng.standard_normal(4)),
-                      rng.standard_normal(3))
 
 
 def test_paper_weights_and_lambda():
@@ -42,10 +39,7 @@ def test_sigma_points_reproduce_mean_and_covariance_on_state_manifold(alpha):
         mean = random_state(rng)
         cov = random_spd(rng, 12, scale=0.01)
         m, c = ut.mean_and_covariance(ut.sigma_points(mean, cov))
-        # The mean sums 24 deviations with weights 1 / (2 (n + lambda)) (3.8e4 at alpha = 1e-3):
-        # their float64 round-off (~1e-16 of |x|) is amplified by that factor; nothing else is.
-        mean_tol = 1e-12 if alpha >= 0.5 else 0.5 / (12 + ut.lam) * 24 * 1e-16 * 10
-        np.testing.assert_allclose(state_boxminus(m, mean), 0.0, atol=mean_tol)
+        np.testing.assert_allclose(state_boxminus(m, mean), 0.0, atol=mean_tolerance(ut))
         np.testing.assert_allclose(c, cov, atol=1e-12)
 
 
@@ -63,21 +57,7 @@ def test_euclidean_linear_model_gives_exact_propagated_covariance():
 def test_state_manifold_linear_map_gives_exact_covariance():
     """x' = [p + dt v, A v, q ⊗ r, B w] is linear in the tangent space: Sigma' = J Sigma J^T."""
     rng = np.random.default_rng(2)
-    dt = 0.01
-    A, B = rng.standard_normal((3, 3)), rng.standard_normal((3, 3))
-    r = qt.normalize(rng.standard_normal(4))
-
-    def fn(X):
-        return np.concatenate([X[:, P] + dt * X[:, V], X[:, V] @ A.T, qt.multiply(X[:, Q], r), X[:, W] @ B.T],
-                              axis=1)
-
-    J = np.zeros((12, 12))
-    J[0:3, 0:3] = np.eye(3)
-    J[0:3, DV] = dt * np.eye(3)
-    J[DV, DV] = A
-    # (q ⊞ d) ⊗ r = (q ⊗ r) ⊞ (R(r)^T d): the right product rotates the body-frame tangent.
-    J[DTHETA, DTHETA] = qt.rotation_matrix(r).T
-    J[DW, DW] = B
+    fn, J = tangent_linear_map(rng)
     ut = UnscentedTransform()
     for _ in range(3):
         mean, cov = random_state(rng), random_spd(rng, 12, scale=0.05)

@@ -14,9 +14,10 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from almpc.geometry import quaternion as qt
-from almpc.systems.state import DTHETA, DV, DW, P, Q, V, W, make_state, state_boxminus
+from almpc.systems.state import state_boxminus
 from almpc.uncertainty.unscented import UnscentedTransform, euclidean
+
+from .ut_cases import mean_tolerance, random_state, tangent_linear_map
 
 alphas = st.one_of(st.sampled_from([1e-3, 1.0]), st.floats(1e-3, 1.0))
 seeds = st.integers(0, 2**32 - 1)
@@ -31,21 +32,12 @@ def drawn_covariance(rng, n, scale, condition):
     return (Qm * eig) @ Qm.T
 
 
-def drawn_state(rng):
-    return make_state(rng.standard_normal(3), rng.standard_normal(3), qt.normalize(rng.standard_normal(4)),
-                      rng.standard_normal(3))
-
-
-def mean_tolerance(ut, scale_of_x):
-    return max(1e-12, 0.5 / (ut.n + ut.lam) * 24 * 1e-16 * 10 * scale_of_x)
-
-
 @settings(max_examples=150, deadline=None)
 @given(seed=seeds, alpha=alphas, log_scale=log_scales, log_cond=log_conditions)
 def test_sigma_points_reproduce_mean_and_covariance_on_the_state_manifold(seed, alpha, log_scale, log_cond):
     rng = np.random.default_rng(seed)
     ut = UnscentedTransform(alpha=alpha)
-    mean = drawn_state(rng)
+    mean = random_state(rng)
     cov = drawn_covariance(rng, 12, 10**log_scale, 10**log_cond)
     m, c = ut.mean_and_covariance(ut.sigma_points(mean, cov))
     np.testing.assert_allclose(state_boxminus(m, mean), 0.0, atol=mean_tolerance(ut, np.abs(mean).max()))
@@ -93,22 +85,9 @@ def test_the_transform_is_exact_for_linear_maps(seed, alpha, n, m_out, log_scale
 def test_the_transform_is_exact_for_maps_linear_in_the_tangent_space(seed, alpha, log_scale):
     """x' = [p + dt v, A v, q ⊗ r, B w]: Sigma' = J Sigma J^T on the state manifold."""
     rng = np.random.default_rng(seed)
-    dt = 0.01
-    A, B = rng.standard_normal((3, 3)), rng.standard_normal((3, 3))
-    r = qt.normalize(rng.standard_normal(4))
-
-    def fn(X):
-        return np.concatenate([X[:, P] + dt * X[:, V], X[:, V] @ A.T, qt.multiply(X[:, Q], r), X[:, W] @ B.T],
-                              axis=1)
-
-    J = np.zeros((12, 12))
-    J[0:3, 0:3] = np.eye(3)
-    J[0:3, DV] = dt * np.eye(3)
-    J[DV, DV] = A
-    J[DTHETA, DTHETA] = qt.rotation_matrix(r).T
-    J[DW, DW] = B
+    fn, J = tangent_linear_map(rng)
     ut = UnscentedTransform(alpha=alpha)
-    mean, cov = drawn_state(rng), drawn_covariance(rng, 12, 10**log_scale, 100.0)
+    mean, cov = random_state(rng), drawn_covariance(rng, 12, 10**log_scale, 100.0)
     m, c = ut.propagate(fn, mean, cov)
     gain = max(1.0, np.abs(J).sum(axis=1).max())
     np.testing.assert_allclose(state_boxminus(m, fn(mean[None])[0]), 0.0,
