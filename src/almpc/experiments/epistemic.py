@@ -48,7 +48,7 @@ def epistemic_cases(cfg, loops: int = 1) -> list[tuple]:
 def run_epistemic(cfg, cases: tuple | None = None) -> list[dict]:
     """One seed: every case x :data:`EPISTEMIC_VARIANTS` (and each UA variant's control); ``cases``:
     a subset of the case labels (default all). One row per flight (``variant``, ``case``)."""
-    from almpc.experiments.paper import _fly, _model, _row, time_mean_state_weights
+    from almpc.experiments.paper import _model, fly_with_control
 
     learner = cfg.options.get("learner") or cfg.learner or DEFAULT_LEARNER
     if learner == "sgd":
@@ -65,18 +65,10 @@ def run_epistemic(cfg, cases: tuple | None = None) -> list[dict]:
     for case, scenario, reference, duration, altitude in chosen:
         flight = dict(scenario=scenario, reference=reference, duration=duration, altitude=altitude)
         for label, name, options in variants:
-            opts = {"learner": learner, **options}
-            result = _fly(cfg, model, log_subdir=f"epistemic/{case}/{label}", controller=name, options=opts,
-                          **flight)
-            rows.append(_row(result, variant=label, case=case))
-            if name not in CONTROL_OF:
-                continue
-            # a crashed UA flight: the time-mean over the part it flew (its row shows the crash)
-            weights = time_mean_state_weights(result)
-            control = _fly(cfg, model, log_subdir=f"epistemic/{case}/{label}_fixed_weights",
-                           controller=CONTROL_OF[name], options={"learner": learner,
-                                                                 "fixed_state_weights": weights}, **flight)
-            rows.append(_row(control, variant=label + "_fixed_weights", case=case))
+            rows += fly_with_control(cfg, model, label, name, {"learner": learner, **options},
+                                     CONTROL_OF.get(name), control_options={"learner": learner},
+                                     log_subdir=f"epistemic/{case}/{label}", row_fields={"case": case},
+                                     **flight)
     return rows
 
 

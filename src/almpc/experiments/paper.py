@@ -268,14 +268,32 @@ def run_ua_ablation(cfg: ExperimentConfig) -> list[dict]:
         duration = cfg.duration or _loop_duration(reference, loops)
         flight = dict(scenario="default", reference=reference, duration=duration)
         for label, name, options in variants:
-            result = _fly(cfg, model, log_subdir=label, controller=name, options=options, **flight)
-            rows.append(_row(result, variant=label))
-            if name != "static_ua":
-                continue
-            weights = time_mean_state_weights(result)
-            control = _fly(cfg, model, log_subdir=label + FIXED_SUFFIX, controller="static",
-                           options={"fixed_state_weights": weights}, **flight)
-            rows.append(_row(control, variant=label + FIXED_SUFFIX, fixed_state_weights=list(weights)))
+            control = "static" if name == "static_ua" else None
+            rows += fly_with_control(cfg, model, label, name, options, control, log_subdir=label,
+                                     weights_column=True, **flight)
+    return rows
+
+
+def fly_with_control(cfg: ExperimentConfig, model, variant: str, controller: str, options: dict,
+                     control: str | None, *, control_options: dict | None = None, log_subdir: str,
+                     row_fields: dict | None = None, weights_column: bool = False, **flight) -> list[dict]:
+    """The row of one flight (``controller`` with ``options``, row ``variant``, kept under
+    ``log_subdir``) and, when ``control`` names a controller, the row of its constant-weight control
+    (Table V's control run): ``control`` with ``control_options`` and ``fixed_state_weights`` = the
+    time-mean of the flight's logged weights (of the part flown if it crashed), same seed and
+    ``flight`` (:class:`FlightSetup` fields), row ``<variant>_fixed_weights`` kept under
+    ``<log_subdir>_fixed_weights``. Both rows carry ``row_fields``; with ``weights_column`` the
+    control's also ``fixed_state_weights``."""
+    fields = row_fields or {}
+    result = _fly(cfg, model, log_subdir=log_subdir, controller=controller, options=options, **flight)
+    rows = [_row(result, variant=variant, **fields)]
+    if control is None:
+        return rows
+    weights = time_mean_state_weights(result)
+    flown = _fly(cfg, model, log_subdir=log_subdir + FIXED_SUFFIX, controller=control,
+                 options={**(control_options or {}), "fixed_state_weights": weights}, **flight)
+    extra = {"fixed_state_weights": list(weights)} if weights_column else {}
+    rows.append(_row(flown, variant=variant + FIXED_SUFFIX, **fields, **extra))
     return rows
 
 
