@@ -91,12 +91,7 @@ class PlantParameters:
                                  f"nominal vehicle's, got {getattr(self, name)!r}")
             if name != "inertia":
                 object.__setattr__(self, name, float(getattr(self, name)))
-        for name in AERO_FIELDS:
-            value = getattr(self, name)
-            if not (_number(value) and 0.0 <= value <= MAX_AERO[name]):
-                raise ValueError(f"PlantParameters.{name}: expected a coefficient in "
-                                 f"[0, {MAX_AERO[name]:g}], got {value!r}")
-            object.__setattr__(self, name, float(value))
+        _freeze_in_range(self, AERO_FIELDS, MAX_AERO, "PlantParameters.", "a coefficient")
 
     @classmethod
     def from_dict(cls, values, *, arg: str = "plant_parameters") -> PlantParameters:
@@ -119,18 +114,8 @@ class PlantParameters:
         """``"mass=1.25,inertia=0.8,body_drag=2"`` (``inertia=0.9:1.0:1.1`` per axis; unnamed
         fields nominal); errors name ``arg``, the field and the expected value."""
         values: dict = {}
-        for part in (p.strip() for p in str(text).split(",")):
-            if not part:
-                continue
-            name, sep, number = part.partition("=")
-            name = name.strip()
-            if not sep or name not in FACTOR_FIELDS + AERO_FIELDS:
-                raise ValueError(f"{arg}: expected FIELD=VALUE with FIELD one of "
-                                 f"{list(FACTOR_FIELDS + AERO_FIELDS)}, got {part!r}")
-            try:
-                numbers = [float(x) for x in number.split(":")]
-            except ValueError:
-                raise ValueError(f"{arg}: {name} expected a number, got {number.strip()!r}") from None
+        for name, number in _assignments(text, arg):
+            numbers = _numbers(arg, name, number, several=True)
             if len(numbers) != 1 and name != "inertia":
                 raise ValueError(f"{arg}: {name} expected one number, got {number.strip()!r}")
             values[name] = tuple(numbers) if name == "inertia" else numbers[0]
@@ -183,6 +168,45 @@ def _number(v) -> bool:
     return number and math.isfinite(v)
 
 
+def _freeze_in_range(obj, names: tuple, high: dict, where: str, expected: str, note: str = "") -> None:
+    """Each field ``name`` of ``names`` of the frozen dataclass ``obj`` checked to be a finite number
+    in ``[0, high[name]]`` and stored as a float; else a ValueError
+    ``"<where><name>: expected <expected> in [0, <high>]<note>, got <value>"``."""
+    for name in names:
+        value = getattr(obj, name)
+        if not (_number(value) and 0.0 <= value <= high[name]):
+            raise ValueError(f"{where}{name}: expected {expected} in [0, {high[name]:g}]{note}, "
+                             f"got {value!r}")
+        object.__setattr__(obj, name, float(value))
+
+
+def _assignments(text: str, arg: str, *, default_ok: bool = False):
+    """The ``(FIELD, VALUE text)`` items of a comma list ``"FIELD=VALUE,..."`` (blank items skipped;
+    an item ``default`` as ``("default", None)`` when ``default_ok``); an item without ``=`` or with
+    an unknown FIELD is a ValueError naming ``arg`` and the fields."""
+    fields = list(FACTOR_FIELDS + AERO_FIELDS)
+    for part in (p.strip() for p in str(text).split(",")):
+        if not part:
+            continue
+        if default_ok and part == "default":
+            yield part, None
+            continue
+        name, sep, number = part.partition("=")
+        name = name.strip()
+        if not sep or name not in fields:
+            form = "'default' or FIELD=VALUE" if default_ok else "FIELD=VALUE"
+            raise ValueError(f"{arg}: expected {form} with FIELD one of {fields}, got {part!r}")
+        yield name, number
+
+
+def _numbers(arg: str, name: str, text: str, *, several: bool) -> list[float]:
+    """The number of ``text`` (``several``: its ``:``-separated numbers); a ValueError names ``arg``."""
+    try:
+        return [float(x) for x in (text.split(":") if several else [text])]
+    except ValueError:
+        raise ValueError(f"{arg}: {name} expected a number, got {text.strip()!r}") from None
+
+
 @dataclasses.dataclass(frozen=True)
 class ParameterRanges:
     """Ranges of :func:`draw_parameters`: relative half-widths ``r`` (factor ~ U[1 - r, 1 + r]) of
@@ -200,18 +224,9 @@ class ParameterRanges:
     flapping: float = 0.0
 
     def __post_init__(self):
-        for name in FACTOR_FIELDS:
-            value = getattr(self, name)
-            if not (_number(value) and 0.0 <= value <= MAX_RELATIVE_RANGE):
-                raise ValueError(f"randomisation range {name}: expected a relative half-width in "
-                                 f"[0, {MAX_RELATIVE_RANGE}] (e.g. 0.2 for +-20 %), got {value!r}")
-            object.__setattr__(self, name, float(value))
-        for name in AERO_FIELDS:
-            value = getattr(self, name)
-            if not (_number(value) and 0.0 <= value <= MAX_AERO[name]):
-                raise ValueError(f"randomisation range {name}: expected a maximum coefficient in "
-                                 f"[0, {MAX_AERO[name]:g}], got {value!r}")
-            object.__setattr__(self, name, float(value))
+        _freeze_in_range(self, FACTOR_FIELDS, dict.fromkeys(FACTOR_FIELDS, MAX_RELATIVE_RANGE),
+                         "randomisation range ", "a relative half-width", " (e.g. 0.2 for +-20 %)")
+        _freeze_in_range(self, AERO_FIELDS, MAX_AERO, "randomisation range ", "a maximum coefficient")
 
     @classmethod
     def default(cls) -> ParameterRanges:
@@ -224,21 +239,11 @@ class ParameterRanges:
         """``"default"`` or ``"mass=0.2,inertia=0.1"`` (unnamed fields: 0; ``default,mass=0.3``:
         the defaults with changes); errors name ``arg``, the field and the expected range."""
         values: dict = {}
-        for part in (p.strip() for p in str(text).split(",")):
-            if not part:
-                continue
-            if part == "default":
+        for name, number in _assignments(text, arg, default_ok=True):
+            if name == "default":
                 values.update(dataclasses.asdict(cls.default()))
-                continue
-            name, sep, number = part.partition("=")
-            name = name.strip()
-            if not sep or name not in FACTOR_FIELDS + AERO_FIELDS:
-                raise ValueError(f"{arg}: expected 'default' or FIELD=VALUE with FIELD one of "
-                                 f"{list(FACTOR_FIELDS + AERO_FIELDS)}, got {part!r}")
-            try:
-                values[name] = float(number)
-            except ValueError:
-                raise ValueError(f"{arg}: {name} expected a number, got {number.strip()!r}") from None
+            else:
+                values[name] = _numbers(arg, name, number, several=False)[0]
         try:
             return cls(**values)
         except ValueError as err:
