@@ -73,6 +73,9 @@ def worker_main(args) -> int:
         if request.get("cmd") == "control":
             _send(_control_chunk(args, request))
             continue
+        if request.get("cmd") == "summarize":
+            _send(_summarize(request))
+            continue
         _send(blocks[request["index"]](request.get("start"), request.get("stop"),
                                        request.get("backend", "auto")))
     return 0
@@ -142,6 +145,22 @@ def _control_chunk(args, request) -> dict:
                                                           qp_backend=request["backend"])
     steps = rp.control_steps(_WORKER_CONTROLLERS[key], _WORKER_REPLAYS[i], start, stop)
     return {k: v.tolist() for k, v in steps.items()}
+
+
+def _summarize(request) -> dict:
+    """The statistics of steps gathered by the main process (which may not import almpc):
+    :func:`almpc.benchmarks.replay.summarize_control` (``what`` "control") or ``summarize_replay``
+    ("replay", with ``label``) of ``steps`` (key -> list) after ``warmup``; ``{"error": ...}`` on a
+    ValueError (e.g. ``--warmup`` not below the replay's solves)."""
+    from almpc.benchmarks import replay as rp
+
+    steps = {k: np.asarray(v, dtype=object if k == "status" else float) for k, v in request["steps"].items()}
+    try:
+        if request["what"] == "control":
+            return rp.summarize_control(steps, request["warmup"])
+        return rp.summarize_replay(steps, request["warmup"], request["label"])
+    except ValueError as err:
+        return {"error": str(err)}
 
 
 def _micro_worker(args):
@@ -597,30 +616,26 @@ def _control_round(worker, i, K, args) -> dict:
                 "start": start, "stop": stop}))
     out = {}
     for (controller, backend), parts in chunks.items():
-        steps = {k: np.concatenate([np.asarray(c[k], float) for c in parts]) for k in parts[0]}
-        out[f"{controller}[{backend}]"] = _summarize_control(steps, args.warmup)
+        out[f"{controller}[{backend}]"] = _ask(worker, {"cmd": "summarize", "what": "control",
+                                                        "steps": _joined(parts), "warmup": args.warmup})
     for b in args.backends:  # against the Nominal step on the same QP back end, same chunks
         nominal = out[f"nominal[{b}]"]["step_ms_median"]
         out[f"adaptive[{b}]"]["ratio_over_nominal"] = out[f"adaptive[{b}]"]["step_ms_median"] / nominal
     return out
 
 
-def _summarize_control(steps, warmup) -> dict:
-    """almpc.benchmarks.replay.summarize_control, repeated here: this process may not import almpc."""
-    s = slice(warmup, len(steps["total"]))
-    out = {"steps": len(steps["total"]) - warmup,
-           "step_ms_median": float(np.median(steps["total"][s]) * 1e3),
-           "step_ms_p99": float(np.percentile(steps["total"][s], 99) * 1e3),
-           "qp_ipm_iterations_mean": float(np.mean(steps["iterations"][s]))}
-    for key in ("update", "unscented", "mpc"):
-        out[f"{key}_ms_median"] = float(np.median(steps[key][s]) * 1e3)
-    return out
+def _joined(chunks, skip=()) -> dict:
+    """The worker's chunks of per-step lists joined, key by key (keys in ``skip`` left out)."""
+    return {k: [v for c in chunks for v in c[k]] for k in chunks[0] if k not in skip}
 
 
 def _ask(worker, request) -> dict:
     worker.stdin.write(json.dumps(request) + "\n")
     worker.stdin.flush()
-    return json.loads(worker.stdout.readline())
+    reply = json.loads(worker.stdout.readline())
+    if "error" in reply:
+        raise RuntimeError(f"the almpc worker: {reply['error']}")
+    return reply
 
 
 def _replay_round(worker, i, rep, prob, args, missing):
@@ -641,25 +656,11 @@ def _replay_round(worker, i, rep, prob, args, missing):
                                              for c in chunks]) for k in chunks[0] if k not in meta}
     ours = {}
     for backend, chunks in ours_steps.items():
-        ours[backend] = _summarize_almpc(cat(chunks), args.warmup, rep["label"])
+        ours[backend] = _ask(worker, {"cmd": "summarize", "what": "replay", "steps": _joined(chunks, meta),
+                                      "warmup": args.warmup, "label": rep["label"]})
         ours[backend]["qp_class"] = chunks[-1].get("qp_class", [None])[0]
         ours[backend]["boxipm_hpipm_fallbacks"] = chunks[-1].get("fallbacks", [0])[0]
     return ours, (None if theirs is None else summarize_acados(cat(their_steps), args.warmup))
-
-
-def _summarize_almpc(steps, warmup, label) -> dict:
-    """almpc.benchmarks.replay.summarize_replay, repeated here: this process may not import almpc."""
-    s = slice(warmup, len(steps["total"]))
-    ms = lambda v: float(np.median(v[s]) * 1e3)  # noqa: E731
-    it = steps["iterations"][s]
-    names, counts = np.unique(steps["status"].astype(str), return_counts=True)
-    return {"replay": label, "solves": len(it), "rti_ms_median": ms(steps["total"]),
-            "rti_ms_p99": float(np.percentile(steps["total"][s], 99) * 1e3),
-            "linearize_ms_median": ms(steps["lin"]), "assembly_ms_median": ms(steps["asm"]),
-            "qp_ms_median": ms(steps["qp"]), "active_bounds_share": float(np.mean(it > 0)),
-            "qp_ipm_iterations_mean": float(np.mean(it)), "u0_max_abs_diff": float(np.max(steps["du"])),
-            "u0_median_abs_diff": float(np.median(steps["du"])),
-            "statuses": {str(k): int(v) for k, v in zip(names, counts, strict=True)}}
 
 
 def _micro_round(worker, i, rep, prob, args, missing):
