@@ -24,7 +24,9 @@ pytestmark = pytest.mark.usefixtures("single_blas_thread")
 
 
 def nonzero(counters: dict) -> dict:
-    return {k: v for k, v in counters.items() if v}
+    """The counts that are not 0, ``learner_extrapolated_updates`` (an event of the Kalman filter,
+    not a failure) left out."""
+    return {k: v for k, v in counters.items() if v and k != "learner_extrapolated_updates"}
 
 
 @pytest.mark.parametrize("key", list(RUNS))

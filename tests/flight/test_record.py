@@ -198,3 +198,23 @@ def test_a_kept_flight_is_reused_only_with_the_same_setup_and_model_bytes():
     assert not _same_setup({**meta, "seed": 1}, setup, digest)
     assert not _same_setup(meta, FlightSetup("static", "payload", "circle", duration=1.0, lr=1e-3), digest)
     assert _model_digest(FlightSetup("nominal")) is None
+
+
+def test_the_kalman_extrapolation_count_is_a_flight_counter_not_a_failure(tmp_path):
+    """``learner_extrapolated_updates``: in the record's counters, summary and files (the learner's
+    own count), left out of the failure counts the CLI warns about; 0 for SGD."""
+    from almpc.flight import FlightSetup, build, fly
+    from almpc.flight.record import failure_counts
+
+    setup = FlightSetup(controller="adaptive", scenario="payload", reference="circle", duration=0.6, seed=1)
+    flight = build(setup)
+    r = fly(setup, flight=flight, out=tmp_path / "k", formats=("npz",))
+    count = r.counters["learner_extrapolated_updates"]
+    assert count == flight.controller.learner.extrapolated_updates > 0
+    assert r.summary()["counters"]["learner_extrapolated_updates"] == count
+    assert read_npz(tmp_path / "k.npz").counters["learner_extrapolated_updates"] == count
+    assert "learner_extrapolated_updates" not in failure_counts(r.counters)
+    assert failure_counts({"learner_extrapolated_updates": 3, "mpc_success": 5, "learner_rolled_back": 1}) \
+        == {"learner_rolled_back": 1}
+    sgd = fly(FlightSetup(controller="adaptive", reference="circle", duration=0.2, learner="sgd"))
+    assert sgd.counters["learner_extrapolated_updates"] == 0

@@ -64,6 +64,8 @@ def test_without_mean_reversion_the_filter_is_the_batch_bayesian_posterior(compi
     rho = np.array(rho)
     if power > 0:
         assert np.ptp(rho) > 1.0 and learner.extrapolated_updates == np.sum(rho > 1)  # unequal rows
+    # the flight counter (LEARNER_COUNTERS) is the same count, raw filter (guard=None) included
+    assert learner.counters["extrapolated_updates"] == np.sum(rho > 1)
     mean, cov = batch_posterior(model, learner, np.array(Phi), np.array(Y), rho)
     W, b = learner.last_layer
     theta = np.concatenate([W, b[:, None]], axis=1)
@@ -269,3 +271,18 @@ def test_the_noise_scale_is_one_up_to_the_reference_features_and_grows_as_the_no
         assert learner.noise_scale(phi_ref) == pytest.approx(1.0, rel=1e-12)
         assert learner.noise_scale(0.5 * phi_ref) == 1.0  # inside the reference norm: the rule's noise
         assert learner.noise_scale(2.0 * phi_ref) == pytest.approx(expected, rel=1e-12)
+
+
+def test_the_extrapolation_count_is_a_learner_counter_zeroed_by_reset():
+    """``counters["extrapolated_updates"]``: the transitions with ``noise_scale(phi) > 1`` (recomputed
+    here from the features), with the guard rails' counters; reset zeroes it."""
+    model, stream = clean_stream(13, 40, scale=0.1)
+    learner = kalman(model)
+    expected = sum(learner.noise_scale(model.features(x, u)) > 1.0 for x, u, _ in stream)
+    for x, u, x_next in stream:
+        learner.observe(x, u, x_next)
+    assert expected > 0
+    assert learner.counters["extrapolated_updates"] == expected
+    assert type(learner.counters["extrapolated_updates"]) is int
+    learner.reset()
+    assert learner.counters["extrapolated_updates"] == 0

@@ -44,7 +44,9 @@ def clean_stream(seed: int, n: int, scale: float = 0.1):
 
 
 def nonzero(counters: dict) -> dict:
-    return {k: v for k, v in counters.items() if v}
+    """The guard rails' counts that are not 0 (``extrapolated_updates``, the Kalman filter's event
+    count and not a guard rail's, left out)."""
+    return {k: v for k, v in counters.items() if v and k != "extrapolated_updates"}
 
 
 @pytest.mark.parametrize("kind", LEARNERS)
@@ -57,7 +59,9 @@ def test_clean_data_gives_the_raw_learners_layer_bit_for_bit(kind):
         assert e_guarded == pytest.approx(e_raw, rel=1e-12)
     for a, b in zip(raw.last_layer, guarded.last_layer, strict=True):
         np.testing.assert_array_equal(a, b)
-    assert guarded.counters == dict.fromkeys(LEARNER_COUNTERS, 0)
+    assert set(guarded.counters) == set(LEARNER_COUNTERS) and not nonzero(guarded.counters)
+    # the filter's extrapolation count is its own, the same with or without guard rails
+    assert guarded.counters["extrapolated_updates"] == raw.counters["extrapolated_updates"]
 
 
 @pytest.mark.parametrize("kind", LEARNERS)
@@ -104,7 +108,7 @@ def test_the_raw_learner_takes_the_nan_for_good(kind):
     bad[3] = np.nan
     learner.observe(x, u, bad)
     assert np.isnan(learner.last_layer[1]).any()
-    assert learner.counters == dict.fromkeys(LEARNER_COUNTERS, 0)
+    assert set(learner.counters) == set(LEARNER_COUNTERS) and not nonzero(learner.counters)
 
 
 @pytest.mark.parametrize("kind", LEARNERS)

@@ -124,8 +124,9 @@ def fly_and_report(args, setup, out: Path | None, stem: str) -> int:
 
 
 def _warn_failures(record) -> None:
-    failures = {k: v for k, v in record.counters.items()
-                if v and not k.endswith("success") and k != "estimates_rejected_longest_run"}
+    from almpc.flight.record import failure_counts
+
+    failures = failure_counts(record.counters)
     if failures:
         text = ", ".join(f"{k} {v}" for k, v in sorted(failures.items()))
         print(f"almpc: warning: {record.status} flight with failures: {text}", file=sys.stderr)

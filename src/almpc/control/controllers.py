@@ -93,10 +93,14 @@ without online learning, where no transition is offered to the learner).
 * ``learner_lr_lowered``: rollbacks after which the SGD learner steps at a lower rate (halved each
   time, down to 1/100 of ``lr``; GuardRails, "Rate after a rollback");
 * ``learner_lr_capped``: SGD steps taken at the stability cap instead of the larger rate
-  (GuardRails, "Stability cap").
+  (GuardRails, "Stability cap");
+* ``learner_extrapolated_updates``: Kalman updates whose features extrapolate beyond the training
+  data's operating point (their noise scaled up, ``kalman_extrapolation_power``); an event, not a
+  failure; 0 for SGD and RLS.
 
 With ``guard_rails=False`` the ``learner_*`` counters stay 0 (the raw learner skips nothing) and
-``trusted`` is ignored; the ``mpc_*`` counters still count.
+``trusted`` is ignored, except ``learner_extrapolated_updates`` (the rule is the filter's, not a
+guard rail); the ``mpc_*`` counters still count.
 """
 
 # Estimate noise of the simulator's default scenario (mocap level), used as the UT prior when no

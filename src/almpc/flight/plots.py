@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from almpc.flight.record import failure_counts
+
 # How far beyond the reference's own range an axis may show [same unit as the data].
 _MARGIN = {"position": 3.0, "attitude": 180.0, "error": 5.0}
 
@@ -53,11 +55,7 @@ def _title(record) -> str:
         "interrupted": " - INTERRUPTED",
         "failed": f" - FAILED ({record.error})",
     }[record.status]
-    failures = {
-        k: v
-        for k, v in record.counters.items()
-        if v and not k.endswith("success") and k != "estimates_rejected_longest_run"
-    }
+    failures = failure_counts(record.counters)
     counts = ("; " + ", ".join(f"{k} {v}" for k, v in sorted(failures.items()))) if failures else ""
     rmse = record.position_rmse_m
     return (

@@ -58,6 +58,14 @@ EXTRA_WIDTHS = {
     "x_plan_next": NX,
 }
 STATUSES = ("completed", "crashed", "interrupted", "failed")
+# counters that count events, not failures (besides every ``*success`` key)
+NOT_FAILURES = ("estimates_rejected_longest_run", "learner_extrapolated_updates")
+
+
+def failure_counts(counters: dict) -> dict:
+    """The failure counters of ``counters`` that are not 0 (``*success`` and :data:`NOT_FAILURES` left
+    out): what the CLI warns about and the plot's title lists."""
+    return {k: v for k, v in counters.items() if v and not k.endswith("success") and k not in NOT_FAILURES}
 _ARRAYS = {
     "t": 0,
     "x_true": NX,

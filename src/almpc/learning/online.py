@@ -285,7 +285,7 @@ def _check_transition(x_prev, u_prev, x_now) -> tuple[np.ndarray, np.ndarray, np
 
 
 LEARNER_COUNTERS = ("skipped_nonfinite", "skipped_implausible", "skipped_untrusted", "rejected_update",
-                    "rolled_back", "lr_lowered", "lr_capped")
+                    "rolled_back", "lr_lowered", "lr_capped", "extrapolated_updates")
 """Keys of ``learner.counters`` (each cumulative since ``reset``):
 
 * ``skipped_nonfinite``: transitions not learned from because ``x_prev``, ``u_prev`` or ``x_now``
@@ -303,7 +303,10 @@ LEARNER_COUNTERS = ("skipped_nonfinite", "skipped_implausible", "skipped_untrust
 * ``lr_lowered``: rollbacks after which a learner with a learning rate (SGD) steps at a lower one
   (:class:`GuardRails`' ``rollback_lr_factor``, down to ``min_lr_fraction``);
 * ``lr_capped``: SGD steps taken at the stability cap instead of the (larger) rate
-  (:class:`GuardRails`' ``stable_step``).
+  (:class:`GuardRails`' ``stable_step``);
+* ``extrapolated_updates``: Kalman filter updates whose features extrapolate (``rho > 1``, the
+  noise scaled up: :meth:`KalmanLastLayer.noise_scale`); an event, not a failure, counted with
+  or without guard rails; 0 for the other learners.
 """
 
 
@@ -1225,6 +1228,11 @@ class KalmanLastLayer(_PosteriorLastLayer):
     @property
     def last_layer(self) -> tuple[np.ndarray, np.ndarray]:
         return self._theta[:, :-1].copy(), self._theta[:, -1].copy()
+
+    @property
+    def counters(self) -> dict[str, int]:
+        """:data:`LEARNER_COUNTERS` -> count since :meth:`reset`, ``extrapolated_updates`` included."""
+        return {**super().counters, "extrapolated_updates": int(self.extrapolated_updates)}
 
     @property
     def prior_covariance(self) -> np.ndarray:
