@@ -202,3 +202,44 @@ def test_a_model_with_nan_weights_fails_every_solve_and_says_so(capsys):
     steps = len(record.t)
     assert record.counters["mpc_nonfinite_input"] == steps and record.counters["fallback_commands"] == steps
     assert np.all(np.isfinite(record.command))
+
+
+def _flight_args(*argv):
+    import argparse
+
+    from almpc.cli.flight_args import add_flight_arguments
+
+    p = argparse.ArgumentParser()
+    add_flight_arguments(p)
+    return p.parse_args(list(argv))
+
+
+@pytest.mark.parametrize(("argv", "flag", "learner"), [
+    (("--lr", "1e-3"), "--lr", "kalman"),
+    (("--batch-size", "5"), "--batch-size", "kalman"),
+    (("--learner", "rls", "--lr", "1e-3"), "--lr", "rls"),
+    (("--options", '{"lr": 1e-3}'), "--options lr", "kalman"),
+    (("--learner", "sgd", "--options", '{"learner": "kalman", "batch_size": 5}'), "--options batch_size",
+     "kalman"),
+])
+def test_sgd_flags_with_another_learner_are_refused_in_one_line(argv, flag, learner, capsys):
+    """--lr / --batch-size are SGD's: with another learner they would change nothing, so they are refused,
+    naming the flag, the learner it applies to and the learner flown (exit 2, before any flight)."""
+    assert main(["fly", "--reference", "hover", "--duration", "0.1", *argv]) == EXIT_USAGE
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    expected = f"almpc fly: error: {flag}: applies to the sgd learner only; the {learner} learner does not"
+    assert err[0].startswith(expected)
+
+
+def test_sgd_flags_reach_the_sgd_learner_and_the_defaults_are_the_setups():
+    from almpc.cli.flight_args import setup_from_args
+    from almpc.flight import FlightSetup
+
+    setup = setup_from_args(_flight_args("--learner", "sgd", "--lr", "1e-3", "--batch-size", "5"))
+    options = setup.active_learning_options()
+    assert (options.learner, options.lr, options.batch_size) == ("sgd", 1e-3, 5)
+    via_options = setup_from_args(_flight_args("--options", '{"learner": "sgd"}', "--lr", "1e-3"))
+    assert via_options.active_learning_options().lr == 1e-3
+    assert setup_from_args(_flight_args()).as_dict() == FlightSetup().as_dict()  # kalman, lr/B untouched
+    assert setup_from_args(_flight_args("--learner", "sgd")).as_dict() == FlightSetup(learner="sgd").as_dict()

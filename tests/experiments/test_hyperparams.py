@@ -102,3 +102,10 @@ def test_cli_flags_reach_the_experiment_and_wrong_ones_are_refused():
                           (("hyperparams", "--batch-sizes", "a"), "--batch-sizes: expected")):
         with pytest.raises(ValueError, match=message):
             params(*argv)
+
+
+@pytest.mark.parametrize("learner", ["kalman", "rls"])
+def test_the_grid_refuses_a_learner_without_a_learning_rate(tmp_path, learner):
+    cfg = paper.ExperimentConfig(out=str(tmp_path), duration=0.1, seeds=1, learner=learner)
+    with pytest.raises(ValueError, match=f"--learner: the hyperparams grid varies the sgd .*{learner}"):
+        paper.run_hyperparams(cfg, batch_sizes=(1,), learning_rates=(1e-3,), loops=(1,))

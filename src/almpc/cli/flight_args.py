@@ -35,8 +35,11 @@ def add_flight_arguments(p, *, reference_default: str | None = "circle") -> None
     p.add_argument("--learner", default="kalman", choices=LEARNERS,
                    help="online learner: kalman (default: Kalman last layer, beyond the paper), sgd (the "
                         "paper's, with --lr and --batch-size), rls (docs/active_learning.md)")
-    p.add_argument("--lr", type=float, default=2e-4, help="SGD learning rate")
-    p.add_argument("--batch-size", type=int, default=20, help="SGD batch size")
+    p.add_argument("--lr", type=float, default=None,
+                   help="SGD learning rate (default 2e-4); only with --learner sgd: another learner "
+                        "refuses it (it has no learning rate)")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="SGD batch size B (default 20); only with --learner sgd, like --lr")
     p.add_argument("--altitude", type=float, default=None, help="hover altitude [m] (hover reference)")
     p.add_argument("--options", default=None,
                    help='JSON object of ActiveLearningOptions fields, e.g. \'{"prior_weight": 1.0}\'')
@@ -53,7 +56,7 @@ def parse_options(text: str | None, arg: str = "--options") -> dict:
     try:
         value = json.loads(text)
     except json.JSONDecodeError as err:
-        raise ValueError(f"{arg}: expected a JSON object, e.g. '{{\"lr\": 1e-3}}'; {err}") from None
+        raise ValueError(f"{arg}: expected a JSON object, e.g. '{{\"prior_weight\": 1.0}}'; {err}") from None
     if not isinstance(value, dict):
         raise ValueError(f"{arg}: expected a JSON object of ActiveLearningOptions fields, got {text!r}")
     return value
@@ -78,14 +81,35 @@ def setup_from_args(args):
     physical = PlantParameters.parse(physical).changed() if physical else {}
     if args.no_guard:
         options = {"guard_rails": False, **options}
+    sgd = check_sgd_arguments(args, options)
     try:
         return FlightSetup(controller=args.controller, scenario=args.scenario, reference=args.reference,
                            vehicle=args.vehicle, duration=args.duration, seed=args.seed, plant=args.plant,
-                           model_path=args.model, learner=args.learner, lr=args.lr,
-                           batch_size=args.batch_size, altitude=args.altitude, options=options,
-                           guard_estimates=not args.no_guard, plant_parameters=physical)
+                           model_path=args.model, learner=args.learner, altitude=args.altitude,
+                           options=options, guard_estimates=not args.no_guard, plant_parameters=physical,
+                           **sgd)
     except ValueError as err:
         raise ValueError(flag_message(str(err))) from None
+
+
+SGD_ONLY = {"lr": "--lr", "batch_size": "--batch-size"}  # ActiveLearningOptions field -> flag
+
+
+def check_sgd_arguments(args, options: dict) -> dict:
+    """The SGD learner's ``lr`` / ``batch_size`` given on the command line (``--lr``, ``--batch-size``;
+    FlightSetup keywords), after checking that the flight's learner (``--options``' ``learner``, else
+    ``--learner``) is ``sgd`` when any of them is given, there or in ``--options``: the other learners
+    have no learning rate or batch, and silently ignoring one would fly another experiment than asked."""
+    learner = options.get("learner", args.learner)
+    given = {field: getattr(args, field) for field in SGD_ONLY if getattr(args, field) is not None}
+    if learner != "sgd":
+        for field, flag in SGD_ONLY.items():
+            where = flag if field in given else f"--options {field}" if field in options else None
+            if where:
+                raise ValueError(f"{where}: applies to the sgd learner only; the {learner} learner does not "
+                                 f"use it (fly --learner sgd, or set the {learner} learner's own fields "
+                                 f"in --options, docs/active_learning.md)")
+    return given
 
 
 def flag_message(message: str) -> str:

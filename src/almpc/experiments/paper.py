@@ -433,6 +433,10 @@ def run_hyperparams(cfg: ExperimentConfig, batch_sizes=PAPER_BATCH_SIZES, learni
     from almpc.trajectories import get_reference
 
     batch_sizes, learning_rates, loops = _check_grid(batch_sizes, learning_rates, loops)
+    learner = cfg.options.get("learner") or cfg.learner or PAPER_LEARNER
+    if learner != "sgd":  # the grid's B and lr are SGD's: another learner would fly one cell N times
+        raise ValueError(f"--learner: the hyperparams grid varies the sgd learner's batch size and learning "
+                         f"rate; the {learner} learner uses neither, got {learner!r}")
     ref = get_reference("ellipse")
     ramp, period = float(getattr(ref, "ramp_time", 0.0)), float(ref.period)
     duration = cfg.duration or _loop_duration("ellipse", max(loops))
