@@ -78,6 +78,13 @@ class _LearnedModelPredictor:
     def dt(self) -> float:
         return float(self.model.dt)
 
+    def _require(self, *attrs: str) -> None:
+        """A ValueError naming this predictor and the first of ``attrs`` its ``model`` lacks."""
+        for attr in attrs:
+            if not hasattr(self.model, attr):
+                raise ValueError(f"{type(self).__name__}.model: expected an object with {attr!r}, "
+                                 f"got {type(self.model).__name__}")
+
     def inputs(self, flight: FlightLog) -> np.ndarray:
         """The logged inputs; for a thrust-input model with an ``input_map`` on a PWM log, the thrusts
         of that map (the ones it was trained on: :mod:`almpc.models.input_map`)."""
@@ -100,10 +107,7 @@ class DiscreteModelPredictor(_LearnedModelPredictor):
     name: str = "discrete"
 
     def __post_init__(self):
-        for attr in ("step", "dt", "input_kind"):
-            if not hasattr(self.model, attr):
-                raise ValueError(f"DiscreteModelPredictor.model: expected an object with {attr!r}, "
-                                 f"got {type(self.model).__name__}")
+        self._require("step", "dt", "input_kind")
 
     def step(self, x, u) -> np.ndarray:
         x, u = _check_batch(x, u)
@@ -129,9 +133,7 @@ class ContinuousModelPredictor(_LearnedModelPredictor):
         if not (hasattr(self.model, "derivative") or hasattr(self.model, "step")):
             raise ValueError("ContinuousModelPredictor.model: expected an object with 'derivative' "
                              f"or 'step', got {type(self.model).__name__}")
-        for attr in ("dt", "input_kind"):
-            if not hasattr(self.model, attr):
-                raise ValueError(f"ContinuousModelPredictor.model: expected an object with {attr!r}")
+        self._require("dt", "input_kind")
         if int(self.substeps) != self.substeps or self.substeps < 1:
             raise ValueError("ContinuousModelPredictor.substeps: expected an integer >= 1, "
                              f"got {self.substeps}")
@@ -160,10 +162,7 @@ class HistoryModelPredictor(_LearnedModelPredictor):
     name: str = "lstm"
 
     def __post_init__(self):
-        for attr in ("rollout_windows", "dt", "input_kind"):
-            if not hasattr(self.model, attr):
-                raise ValueError(f"HistoryModelPredictor.model: expected an object with {attr!r}, "
-                                 f"got {type(self.model).__name__}")
+        self._require("rollout_windows", "dt", "input_kind")
 
     def rollout_windows(self, x, u, starts, n_steps: int, step_every: int = 1) -> np.ndarray:
         return self.model.rollout_windows(x, u, starts, n_steps, step_every)
