@@ -76,17 +76,9 @@ def epistemic_table(rows: list[dict]) -> str:
     """Aggregated rows as one line per case, one column per variant (position RMSE [m] mean ± std,
     change vs Static, crashes), then the win counts: each UA variant vs Static and vs its own
     constant-weight control, and epistemic vs aleatoric-only."""
-    from almpc.experiments.paper import _beats, _cell
+    from almpc.experiments.paper import _beats, variant_table
 
-    by_case: dict[str, dict] = {}
-    for r in rows:
-        by_case.setdefault(r["case"], {})[r["variant"]] = r
-    variants = list(dict.fromkeys(r["variant"] for r in rows))
-    lines = ["| case | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
-    for case, cells in by_case.items():
-        static = cells.get("static")
-        texts = [_cell(cells[v], None if v == "static" else static) if v in cells else "" for v in variants]
-        lines.append(f"| {case} | " + " | ".join(texts) + " |")
+    by_case, variants, lines = variant_table(rows, "case", "case")
 
     def wins(a: str, b: str, subset) -> str:
         pairs = [c for k, c in by_case.items() if k in subset and a in c and b in c]

@@ -312,18 +312,26 @@ def _cell(row: dict, static: dict | None) -> str:
     return text
 
 
+def variant_table(rows: list[dict], key: str, heading: str) -> tuple[dict, list, list[str]]:
+    """Aggregated rows grouped as ``{row[key]: {variant: row}}``, the variants in order of appearance,
+    and the markdown lines of one line per group (column ``heading``), one column per variant
+    (position RMSE [m] mean ± std, change vs Static, crashes)."""
+    groups: dict[str, dict] = {}
+    for r in rows:
+        groups.setdefault(r[key], {})[r["variant"]] = r
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    lines = [f"| {heading} | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
+    for name, cells in groups.items():
+        static = cells.get("static")
+        texts = [_cell(cells[v], None if v == "static" else static) if v in cells else "" for v in variants]
+        lines.append(f"| {name} | " + " | ".join(texts) + " |")
+    return groups, variants, lines
+
+
 def ua_ablation_table(rows: list[dict]) -> str:
     """Aggregated ``run_ua_ablation`` rows as Table V: one line per trajectory, one column per variant
     (position RMSE [m] mean ± std, change vs Static), then the win counts vs Static and vs the control."""
-    by_ref: dict[str, dict] = {}
-    for r in rows:
-        by_ref.setdefault(r["reference"], {})[r["variant"]] = r
-    variants = list(dict.fromkeys(r["variant"] for r in rows))
-    lines = ["| trajectory | " + " | ".join(variants) + " |", "|---|" + "---|" * len(variants)]
-    for reference, cells in by_ref.items():
-        static = cells.get("static")
-        texts = [_cell(cells[v], None if v == "static" else static) if v in cells else "" for v in variants]
-        lines.append(f"| {reference} | " + " | ".join(texts) + " |")
+    by_ref, variants, lines = variant_table(rows, "reference", "trajectory")
     wins = []
     for v in variants:
         # every variant vs Static; a UA variant also vs its own fixed-weights control
