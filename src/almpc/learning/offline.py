@@ -313,6 +313,17 @@ def _rollout_loss(net: TorchDiscreteMLP, X, U, state_scale) -> torch.Tensor:
     return total / steps
 
 
+def _finite_loss(loss: torch.Tensor, epoch: int, batch: str) -> float:
+    """The batch's loss as a float, checked before the optimiser's step (so the weights stay those of
+    the last batch): a NonFiniteLossError naming ``epoch`` and ``batch`` (e.g. "3 of 12") if not finite."""
+    value = float(loss.detach())
+    if not math.isfinite(value):
+        raise NonFiniteLossError(f"training: loss {value} at epoch {epoch} (batch {batch}); stopped, no "
+                                 f"model written (expected a finite loss: lower the learning rate or check "
+                                 f"the data)")
+    return value
+
+
 def _batch_loss(net, data: _Tensors, idx, weights, config, state_scale) -> torch.Tensor:
     loss = _one_step_loss(net, data.z[idx], data.y[idx], weights, config.loss, config.loss_scale)
     if config.rollout_steps >= 2 and config.rollout_weight > 0:
@@ -487,11 +498,7 @@ def _train_epoch(net, optimizer, data: _Tensors, generator, weights, config, sta
         idx = perm[start:start + config.batch_size]
         optimizer.zero_grad(set_to_none=True)
         loss = _batch_loss(net, data, idx, weights, config, state_scale)
-        value = float(loss.detach())
-        if not math.isfinite(value):  # checked before the step: the weights stay those of the last batch
-            raise NonFiniteLossError(f"training: loss {value} at epoch {epoch} (batch {batch + 1} of "
-                                     f"{n_batches}); stopped, no model written (expected a finite loss: "
-                                     f"lower the learning rate or check the data)")
+        value = _finite_loss(loss, epoch, f"{batch + 1} of {n_batches}")
         loss.backward()
         optimizer.step()
         total += value * idx.numel()
@@ -649,11 +656,7 @@ def train_lstm(train_flights: list[FlightLog], val_flights: list[FlightLog], con
             idx = perm[start:start + config.batch_size]
             optimizer.zero_grad(set_to_none=True)
             loss = _lstm_loss(net, Xt[idx], Ut[idx], L, state_scale)
-            value = float(loss.detach())
-            if not math.isfinite(value):
-                raise NonFiniteLossError(f"training: loss {value} at epoch {epoch} (batch {batch + 1}); "
-                                         f"stopped, no model written (expected a finite loss: lower the "
-                                         f"learning rate or check the data)")
+            value = _finite_loss(loss, epoch, f"{batch + 1}")
             loss.backward()
             optimizer.step()
             total += value * idx.numel()
