@@ -326,7 +326,7 @@ class Engine:
 
     def map_threads(self, fn, items) -> list:
         """``[fn(item) for item in items]``, each in its own thread (so their tasks run at once),
-        the calling thread's section carried over."""
+        the calling thread's section carried over; with the serial executor one after the other."""
         name = self.section
 
         def run(item):
@@ -334,6 +334,10 @@ class Engine:
             return fn(item)
 
         items = list(items)
+        if isinstance(self.executor, SerialExecutor):
+            # the tasks run in this process: one at a time, in order (concurrent trainings would share
+            # torch's global seed and thread settings, so serial runs would not repeat bit for bit)
+            return [run(item) for item in items]
         with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(items))) as pool:
             return list(pool.map(run, items))
 
