@@ -91,3 +91,15 @@ def test_the_rule_summary_scores_ratios_to_the_identified_model_fold_by_fold(tmp
     assert rows[0].startswith("| heading | 2 | 2 | 2.2500 ± 0.2500 |")
     assert rows[1].startswith("| physics_identified | 1 | 2 |")
     assert out["models"]["heading"]["w_ratio_physics_identified@0.5"]["seeds"] == {"0": 0.75, "1": 1.25}
+
+
+def test_bad_kinds_is_one_line_naming_the_option_before_any_work(tmp_path, capsys):
+    from almpc.cli import main
+
+    out = tmp_path / "out"
+    code = main(["study", "lofo", "--data", str(_fake_nanobench(tmp_path)), "--out", str(out), "--families",
+                 "circle", "--kinds", "discrete,lstm", "--no-identify"])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--kinds: expected a non-empty subset of ('discrete', 'continuous')" in err[0]
+    assert not (out / "circle").exists()

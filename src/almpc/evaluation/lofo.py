@@ -4,15 +4,20 @@ For every trajectory family F found in ``--data`` (never a fixed list: families 
 files' metadata / names):
 
 1. a folder of links to the CSVs (and metadata) of every *other* family is made;
-2. ``almpc train --kind discrete`` and ``--kind continuous`` train on it (same options), and
-   ``almpc identify`` identifies the physics parameters on it (``physics_identified``);
-3. ``almpc evaluate-prediction --groups F --models ... --physics-identified ... --json`` evaluates
-   on F's flights only.
+2. ``almpc train --kind discrete`` and ``--kind continuous`` train on it (same options; ``--kinds``
+   picks which), and ``almpc identify`` identifies the physics parameters on it
+   (``physics_identified``; ``--no-identify`` leaves that model out);
+3. ``almpc evaluate-prediction --groups F --models ... --physics-identified ... --out F/evaluation``
+   evaluates on F's flights only.
 
 Results (one JSON per family and a Markdown table at the ``--table-horizon``) land in ``--out``.
 Run it with ``nice``: each training is a separate ``almpc train`` process on one thread.
 
-    python -m almpc.evaluation.lofo --data ../shared/data/nanobench --out runs/lofo --epochs 40
+    almpc study lofo --data ../shared/data/nanobench --out runs/lofo -- --epochs 40
+    # the heading-frame comparison of docs/beyond_paper.md (one folder per frame; the discrete model only)
+    almpc study lofo --data ../shared/data/nanobench --out runs/lofo_heading --kinds discrete --no-identify \
+        --discrete-args "--frame heading" -- --epochs 300 --patience 30 --seed 0 --dt 0.01 --loss cauchy \
+        --loss-scale 1 --threads 1
 """
 
 from __future__ import annotations
@@ -64,29 +69,48 @@ def almpc(*args: str, log, ok_codes: tuple[int, ...] = (0,)) -> subprocess.Compl
     return proc
 
 
+KINDS = ("discrete", "continuous")
+
+
 def run_family(data: Path, family: str, others: list[Path], out: Path, train_args: list[str],
                horizons: str, log, discrete_args: tuple[str, ...] = (),
-               identify_args: tuple[str, ...] = ()) -> dict:
+               identify_args: tuple[str, ...] = (), kinds: tuple[str, ...] = KINDS, identify: bool = True,
+               runner=None) -> dict:
+    """Train ``kinds`` on ``others``, identify the physics (``identify``), evaluate on ``family``
+    -> ``almpc evaluate-prediction``'s JSON (also kept as ``out/family/evaluation.json``).
+
+    ``runner(*almpc_args, log=, ok_codes=)`` runs one ``almpc`` command (default :func:`almpc`: a
+    subprocess); the evaluation is read from the ``--out`` folder it writes, so a runner that calls
+    :func:`almpc.cli.main` in its own process gives the same result (``almpc reproduce``'s
+    ``study_heading`` section does).
+    """
+    run = runner or almpc
+    bad = [k for k in kinds if k not in KINDS]
+    if bad or not kinds:
+        raise ValueError(f"--kinds: expected a non-empty subset of {KINDS}, got {tuple(kinds)}")
     fam_dir = out / family
     train_dir = link_folder(fam_dir / "train_data", others)
     files = {}
-    for kind in ("discrete", "continuous"):
+    for kind in kinds:
         path = fam_dir / f"{kind}.npz"
         if not path.is_file():  # an existing model is reused (reruns, or a shared baseline)
             extra = discrete_args if kind == "discrete" else ()
-            almpc("train", "--data", str(train_dir), "--vehicle", "crazyflie", "--kind", kind,
-                  "--out", str(path), "--no-progress", *train_args, *extra, log=log)
+            run("train", "--data", str(train_dir), "--vehicle", "crazyflie", "--kind", kind,
+                "--out", str(path), "--no-progress", *train_args, *extra, log=log)
         files[kind] = path
-    identified = fam_dir / "physics_identified.json"
-    if not identified.is_file():  # identified on the training families only, like the networks
-        almpc("identify", "--data", str(train_dir), "--vehicle", "crazyflie", "--out", str(identified),
-              *identify_args, log=log)
+    physics = "none"
+    if identify:
+        identified = fam_dir / "physics_identified.json"
+        if not identified.is_file():  # identified on the training families only, like the networks
+            run("identify", "--data", str(train_dir), "--vehicle", "crazyflie", "--out", str(identified),
+                *identify_args, log=log)
+        physics = str(identified)
     models = ",".join(f"{k}={p}" for k, p in files.items())
-    proc = almpc("evaluate-prediction", "--vehicle", "crazyflie", "--data", str(data), "--groups", family,
-                 "--models", models, "--physics-identified", str(identified),
-                 "--horizons", horizons, "--json", "--quiet", log=log,
-                 ok_codes=(0, 1))  # 1: nothing evaluable; the JSON says why
-    result = json.loads(proc.stdout)
+    run("evaluate-prediction", "--vehicle", "crazyflie", "--data", str(data), "--groups", family,
+        "--models", models, "--physics-identified", physics, "--horizons", horizons,
+        "--out", str(fam_dir / "evaluation"), "--force", "--quiet", log=log,
+        ok_codes=(0, 1))  # 1: nothing evaluable; the JSON says why
+    result = json.loads((fam_dir / "evaluation" / "result.json").read_text())
     (fam_dir / "evaluation.json").write_text(dumps_strict(result, indent=1))
     return result
 
@@ -128,6 +152,10 @@ def main(argv=None) -> int:
                    help="extra `almpc train` options for the discrete model only, e.g. '--rollout-steps 5'")
     p.add_argument("--identify-args", default="",
                    help="extra `almpc identify` options, e.g. '--refine-horizon 0'")
+    p.add_argument("--kinds", default=",".join(KINDS),
+                   help="the learned models trained per fold (comma-separated subset of discrete,continuous)")
+    p.add_argument("--no-identify", action="store_true",
+                   help="no `almpc identify`: the physics_identified model is left out of the evaluation")
     p.add_argument("train_args", nargs=argparse.REMAINDER,
                    help="after --: options passed to both `almpc train` runs (e.g. -- --epochs 40)")
     args = p.parse_args(argv)
@@ -148,7 +176,9 @@ def main(argv=None) -> int:
             raise ValueError(f"--families: {family!r} not in {sorted(fams)}")
         others = [c for f, cs in fams.items() if f != family for c in cs]
         results[family] = run_family(args.data, family, others, args.out, train_args, args.horizons, log,
-                                     tuple(args.discrete_args.split()), tuple(args.identify_args.split()))
+                                     tuple(args.discrete_args.split()), tuple(args.identify_args.split()),
+                                     kinds=tuple(k.strip() for k in args.kinds.split(",") if k.strip()),
+                                     identify=not args.no_identify)
     md = []
     for h in args.table_horizons.split(","):
         key = str(float(h))
