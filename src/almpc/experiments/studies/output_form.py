@@ -75,6 +75,23 @@ def compare_variants(train_flights, val_flights, *, dt: float, vehicle: str, inp
     return results
 
 
+def run_output_form(flights, *, vehicle: str, dt: float | None = None, seed: int = 0, epochs: int = 100,
+                    patience: int = 30, val_fraction: float = 0.2, val_filter: str | None = None,
+                    variants=None, log=None) -> dict:
+    """What ``python -m almpc.experiments.studies.output_form --json`` prints, from loaded ``flights``:
+    split by whole flights as ``almpc train`` does (``seed``), train ``variants`` (default all of
+    :data:`VARIANTS`; each trains alone, so a subset gives the same entries) with one budget ->
+    ``{"dt", "train_flights", "val_flights", "results": {variant: compare_variants' entry}}``.
+    ``dt`` None: the data's median sample period, rounded to 1 us."""
+    dt = dt or round(float(np.median([f.dt for f in flights])), 6)
+    train_f, val_f = datasets.split_flights(flights, val_fraction=val_fraction, val_filter=val_filter,
+                                            rng=seed)
+    base = TrainConfig(epochs=epochs, patience=patience, seed=seed)
+    results = compare_variants(train_f, val_f, dt=dt, vehicle=vehicle, input_kind=flights[0].input_kind,
+                               base=base, variants=variants, log=log)
+    return {"dt": dt, "train_flights": len(train_f), "val_flights": len(val_f), "results": results}
+
+
 def markdown(results: dict, horizons_s=(0.1, 0.5)) -> str:
     head = "| variant | epochs | 1-step v [m/s] | 1-step w [rad/s] | 1-step att [deg] |"
     sep = "|---|---|---|---|---|"
@@ -123,17 +140,13 @@ def main(argv=None) -> int:
 
         flights = synthetic_flights(vehicle, np.random.default_rng(args.seed), n_flights=20, duration=30.0,
                                     state_noise_std=args.noise)
-    dt = args.dt or round(float(np.median([f.dt for f in flights])), 6)
-    train_f, val_f = datasets.split_flights(flights, val_fraction=args.val_fraction,
-                                            val_filter=args.val_filter, rng=args.seed)
-    base = TrainConfig(epochs=args.epochs, patience=args.patience, seed=args.seed)
-    results = compare_variants(train_f, val_f, dt=dt, vehicle=vehicle.name, input_kind=flights[0].input_kind,
-                               base=base, log=lambda s: print(s, file=sys.stderr))
+    done = run_output_form(flights, vehicle=vehicle.name, dt=args.dt, seed=args.seed, epochs=args.epochs,
+                           patience=args.patience, val_fraction=args.val_fraction, val_filter=args.val_filter,
+                           log=lambda s: print(s, file=sys.stderr))
     if args.json:
-        print(json.dumps({"data": args.data or f"synthetic(noise={args.noise})", "dt": dt,
-                          "train_flights": len(train_f), "val_flights": len(val_f), "results": results}))
+        print(json.dumps({"data": args.data or f"synthetic(noise={args.noise})", **done}))
     else:
-        print(markdown(results))
+        print(markdown(done["results"]))
     return 0
 
 
