@@ -9,7 +9,8 @@ Writes DIR/index.html (self-contained, open it in a browser) and DIR/report.md. 
 task cached under DIR/cache by a hash of its full setup and the model file's bytes: rerun the same
 command after an interruption and it resumes; rerun a finished one and only the report is redrawn.
 Sections: payload, mixed_props, wind, trajectories, ua_ablation, loops, mass_growth, hyperparams,
-wind_line, table_iv, table_iv_real, table_vi, faults, soak, study (docs/reproduce.md).
+wind_line, table_iv, table_iv_real, table_vi, faults, soak, study, study_heading, study_output_form
+(docs/reproduce.md).
 `almpc reproduce --out DIR --summary-md README_part.md` writes the summary table of a finished run.
 """
 

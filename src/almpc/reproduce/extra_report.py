@@ -1,5 +1,6 @@
 """Figures, extra tables and claims of the sections beyond the eight paper experiments: Table IV on
-real flights (with the rollout figure), Table VI, faults, soak and the model-learning study.
+real flights (with the rollout figure), Table VI, faults, soak and the model-learning studies (losses
+and data size, the heading frame, the output form).
 
 Figures take a :class:`~almpc.reproduce.sections.SectionResult` and return a matplotlib figure (or
 None); ``extra_markdown(name, result)`` gives the markdown shown under a section's table (the
@@ -486,18 +487,236 @@ def claims_study(rows, per_seed):
     return out
 
 
+# --- the heading frame, leave one family out -------------------------------------------------------------
+# docs/beyond_paper.md, "Heading frame on real data": 300 epochs, patience 30, seed 0, Cauchy loss (c = 1),
+# dt 0.01 s; pooled RMSE at 0.5 s on the held-out family: (v world, v heading, w world, w heading)
+HEADING_DOCS_05 = {
+    "circle": (0.0800, 0.0774, 0.2664, 0.2656),
+    "figure_eight": (0.1494, 0.1447, 0.3248, 0.3191),
+    "helix": (0.0802, 0.0776, 0.2529, 0.2527),
+    "linear_ramp": (0.0608, 0.0619, 0.1632, 0.1634),
+    "oval": (0.0925, 0.0908, 0.2598, 0.2588),
+    "trefoil": (0.1379, 0.1111, 0.2786, 0.2654),
+}
+HEADING_DOCS_MEAN_05 = {"v": -6.2, "w": -1.3}  # mean over the six families, heading / world - 1 [%]
+HEADING_TIE = 0.02  # "beats or ties": heading / world - 1 <= 2 % (the docs' decision rule)
+HEADING_RULES = (
+    "Verdicts, fixed before the run (docs/reproduce.md): per quantity at 0.5 s, heading beats or ties "
+    "(within 2 %) world on every (held-out family, seed) pair: **met** (docs: 6/6); on at least 2/3 of "
+    "them (the docs' shipping rule: 4 of 6): **different**; fewer: **not met**. The change of the mean "
+    "over families (heading / world - 1, per seed): **met** with the docs' sign and at least half its "
+    "size (v -6.2 %, w -1.3 %), **different** with the sign but smaller, **not met** with the other sign."
+)
+
+
+def _heading_changes(per_seed, horizon: str, q: str) -> tuple[list[float], list[float]]:
+    """Per (family, seed): heading / world - 1; per seed: mean(heading) / mean(world) - 1 over the
+    families where both are finite."""
+    pairs, means = [], []
+    key = f"{q}_rmse_{horizon}s"
+    for rows in per_seed:
+        by = {(r["reference"], r["variant"]): r.get(key, math.nan) for r in rows}
+        fams = [f for (f, v) in by if v == "world" and math.isfinite(by[(f, "world")])
+                and math.isfinite(by.get((f, "heading"), math.nan)) and by[(f, "world")] > 0]
+        pairs += [by[(f, "heading")] / by[(f, "world")] - 1 for f in fams]
+        if fams:
+            heading, world = (np.mean([by[(f, v)] for f in fams]) for v in ("heading", "world"))
+            means.append(heading / world - 1)
+    return pairs, means
+
+
+def claims_heading(rows, per_seed):
+    """Heading vs world at 0.5 s (:data:`HEADING_RULES`): ties-or-better per (family, seed) pair and
+    the change of the mean over families, v and w."""
+    s, item, out = "study_heading", "docs/beyond_paper.md", []
+    if not any(k == "v_rmse_0.5s" for r in rows for k in r):
+        return out
+    for q in ("v", "w"):
+        pairs, _ = _heading_changes(per_seed, "0.5", q)
+        wins = sum(c <= HEADING_TIE for c in pairs)
+        share = wins / len(pairs) if pairs else math.nan
+        verdict = C.NA if not pairs else C.MET if wins == len(pairs) else C.DIFFERENT if share >= 2 / 3 \
+            else C.NOT_MET
+        out.append(C.Claim(s, item, f"heading beats or ties (within 2 %) world, {q} RMSE at 0.5 s, per "
+                           "held-out family and seed", "6/6 (300 epochs, seed 0)",
+                           f"{wins}/{len(pairs)}", verdict))
+    for q in ("v", "w"):
+        _, means = _heading_changes(per_seed, "0.5", q)
+        out.append(C.relative(s, item, f"heading vs world: {q} RMSE at 0.5 s, mean over held-out families",
+                              HEADING_DOCS_MEAN_05[q], np.asarray(means, float)))
+        out[-1].paper = f"{HEADING_DOCS_MEAN_05[q]:+.1f} %"
+    return out
+
+
+def fig_heading(result):
+    """heading / world - 1 per held-out family (mean over seeds, each seed a dot), v and w per
+    horizon; the 2 % tie band shaded; the docs' 0.5 s changes as crosses."""
+    if not result.rows:
+        return None
+    plt = _plt()
+    hs = _horizons(result.rows)
+    fams = list(dict.fromkeys(r["reference"] for r in result.rows))
+    fig, axes = plt.subplots(2, len(hs), figsize=(4.5 * len(hs), 6.5), squeeze=False)
+    for col, h in enumerate(hs):
+        for row, q in enumerate(("v", "w")):
+            ax = axes[row][col]
+            for seed_rows in result.per_seed:
+                by = {(r["reference"], r["variant"]): r.get(f"{q}_rmse_{h}s", np.nan) for r in seed_rows}
+                y = [100 * (by.get((f, "heading"), np.nan) / by.get((f, "world"), np.nan) - 1) for f in fams]
+                ax.plot(np.arange(len(fams)), y, "o", color="C0", alpha=0.6)
+            by = {(r["reference"], r["variant"]): r.get(f"{q}_rmse_{h}s", np.nan) for r in result.rows}
+            mean = [100 * (by.get((f, "heading"), np.nan) / by.get((f, "world"), np.nan) - 1) for f in fams]
+            ax.bar(np.arange(len(fams)), mean, 0.6, color="C0", alpha=0.4, label="ours (mean over seeds)")
+            if float(h) == 0.5:
+                j = 0 if q == "v" else 2
+                docs = [100 * (HEADING_DOCS_05[f][j + 1] / HEADING_DOCS_05[f][j] - 1) if f in HEADING_DOCS_05
+                        else np.nan for f in fams]
+                ax.plot(np.arange(len(fams)), docs, "x", color="k", ms=8, label="docs/beyond_paper.md")
+            ax.axhspan(-100, 100 * HEADING_TIE, color="C2", alpha=0.08)
+            ax.axhline(100 * HEADING_TIE, color="C2", lw=0.8, ls="--", label="tie band (+2 %)")
+            ax.axhline(0, color="k", lw=0.6)
+            lim = np.nanmax(np.abs(np.concatenate([mean, [5.0]]))) * 1.3
+            ax.set_ylim(-lim, lim)
+            ax.set_xticks(np.arange(len(fams)), fams, fontsize=7, rotation=25)
+            ax.set(ylabel=f"{q} RMSE: heading / world - 1 [%]", title=f"held-out family, {q} at {h} s")
+            ax.grid(alpha=0.3, axis="y")
+            ax.legend(fontsize=7)
+    return fig
+
+
+def heading_markdown(result) -> str:
+    lines = [HEADING_RULES, "",
+             "At 0.5 s, heading / world - 1 per held-out family: docs/beyond_paper.md (300 epochs, patience "
+             "30, seed 0) beside ours (mean over seeds):", "",
+             "| held-out family | v docs | v ours | w docs | w ours |", "|---|---|---|---|---|"]
+    by = {(r["reference"], r["variant"]): r for r in result.rows}
+    for fam in dict.fromkeys(r["reference"] for r in result.rows):
+        cells = []
+        for j, q in ((0, "v"), (2, "w")):
+            d = HEADING_DOCS_05.get(fam)
+            cells.append("-" if d is None else f"{100 * (d[j + 1] / d[j] - 1):+.1f} %")
+            a = by.get((fam, "heading"), {}).get(f"{q}_rmse_0.5s", math.nan)
+            b = by.get((fam, "world"), {}).get(f"{q}_rmse_0.5s", math.nan)
+            ok = math.isfinite(a) and math.isfinite(b) and b > 0
+            cells.append(f"{100 * (a / b - 1):+.1f} %" if ok else "-")
+        lines.append(f"| {fam} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --- the output form (residual, direct, continuous-time) -------------------------------------------------
+# docs/models.md, "Residual or direct output, discrete or continuous: measured": NanoBench, dt 0.01 s, 100
+# epochs max, patience 30, seed 0; 0.5 s open-loop rollout on the validation flights, (p, v, attitude)
+# as RMS error norms [m, m/s, deg] (the ratios below do not depend on norm vs component RMSE)
+OUTPUT_FORM_DOCS_05 = {
+    "discrete_residual": (0.06311, 0.2859, 5.441),
+    "discrete_direct": (0.1326, 0.5462, 7.35),
+    "continuous": (0.0729, 0.3542, 9.462),
+}
+OUTPUT_FORM_QUANTITIES = (("p", "p_rmse_0.5s", "position"), ("v", "v_rmse_0.5s", "velocity"),
+                          ("att", "att_deg_0.5s", "attitude"))
+OUTPUT_FORM_RULES = (
+    "Verdicts, fixed before the run (docs/reproduce.md): each change at 0.5 s (per seed, then mean ± "
+    "std) is **met** with the docs' sign and at least half its size, **different** with the sign but "
+    "smaller, **not met** with the other sign (docs/models.md: residual vs direct p -52 %, v -48 %, "
+    "attitude -26 %; residual vs continuous p -13 %, v -19 %, attitude -43 %)."
+)
+
+
+def _docs_pct(a: str, b: str, j: int) -> float:
+    return 100 * (OUTPUT_FORM_DOCS_05[a][j] / OUTPUT_FORM_DOCS_05[b][j] - 1)
+
+
+def claims_output_form(rows, per_seed):
+    """The residual model against the direct one and against the continuous-time baseline: the change
+    of the 0.5 s rollout error in p, v and attitude (:data:`OUTPUT_FORM_RULES`)."""
+    s, item, out = "study_output_form", "docs/models.md", []
+    for other in ("discrete_direct", "continuous"):
+        for j, (_, key, label) in enumerate(OUTPUT_FORM_QUANTITIES):
+            values = []
+            for seed_rows in per_seed:
+                by = {r["variant"]: r.get(key, math.nan) for r in seed_rows}
+                a, b = by.get("discrete_residual", math.nan), by.get(other, math.nan)
+                if math.isfinite(a) and math.isfinite(b) and b > 0:
+                    values.append(a / b - 1)
+            if not values and not any(r["variant"] == other for r in rows):
+                continue
+            pct = _docs_pct("discrete_residual", other, j)
+            claim = C.relative(s, item, f"residual vs {other}: {label} RMSE of 0.5 s rollouts", pct,
+                               np.asarray(values, float))
+            d = OUTPUT_FORM_DOCS_05
+            claim.paper = f"{d['discrete_residual'][j]:.3g} vs {d[other][j]:.3g} ({pct:+.0f} %)"
+            out.append(claim)
+    return out
+
+
+def fig_output_form(result):
+    """One-step, 0.1 s and 0.5 s errors per variant (mean ± std over seeds): position, velocity,
+    attitude; the docs' 0.5 s values (RMS error norms / sqrt 3 for p and v) as crosses."""
+    if not result.rows:
+        return None
+    plt = _plt()
+    hs = [k[len("p_rmse_"):-1] for k in result.rows[0] if k.startswith("p_rmse_") and k.endswith("s")]
+    steps = ["1 step", *[f"{h} s" for h in hs]]
+    keys = {"p": [None, *[f"p_rmse_{h}s" for h in hs]],
+            "v": ["one_step_v_rmse", *[f"v_rmse_{h}s" for h in hs]],
+            "att": ["one_step_att_deg", *[f"att_deg_{h}s" for h in hs]]}
+    units = {"p": "position RMSE [m]", "v": "velocity RMSE [m/s]", "att": "attitude RMSE [deg]"}
+    variants = [r["variant"] for r in result.rows]
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    width = 0.8 / len(variants)
+    for ax, (j, q) in zip(axes, enumerate(("p", "v", "att")), strict=True):
+        for k, r in enumerate(result.rows):
+            y = [r.get(key, np.nan) if key else np.nan for key in keys[q]]
+            e = [r.get(f"{key}_std", np.nan) if key else np.nan for key in keys[q]]
+            ax.bar(np.arange(len(steps)) + k * width, y, width, yerr=e, label=r["variant"], color=f"C{k}")
+            d = OUTPUT_FORM_DOCS_05.get(r["variant"])
+            if d is not None and "0.5" in hs:
+                scale = 1.0 if q == "att" else 1 / math.sqrt(3)
+                ax.plot(len(steps) - 1 + k * width, d[j] * scale, "x", color="k", ms=8,
+                        label="docs/models.md (0.5 s)" if k == 0 else None)
+        ax.set_xticks(np.arange(len(steps)) + 0.4 - width / 2, steps)
+        ax.set(ylabel=units[q], yscale="log", title=f"{q}: validation flights")
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=7)
+    return fig
+
+
+def output_form_markdown(result) -> str:
+    lines = [OUTPUT_FORM_RULES, ""]
+    by = {r["variant"]: r for r in result.rows}
+    if "discrete_residual" in by:
+        lines += ["Change of the 0.5 s rollout error, residual vs the other form: docs/models.md (one seed) "
+                  "beside ours (mean over seeds):", "",
+                  "| against | p docs | p ours | v docs | v ours | attitude docs | attitude ours |",
+                  "|---|---|---|---|---|---|---|"]
+        for other in ("discrete_direct", "continuous"):
+            if other not in by:
+                continue
+            cells = []
+            for j, (_, key, _) in enumerate(OUTPUT_FORM_QUANTITIES):
+                a, b = by["discrete_residual"].get(key, math.nan), by[other].get(key, math.nan)
+                ours = f"{100 * (a / b - 1):+.0f} %" if math.isfinite(a) and math.isfinite(b) and b else "-"
+                cells += [f"{_docs_pct('discrete_residual', other, j):+.0f} %", ours]
+            lines.append(f"| {other} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 FIGURES = {
     "table_iv_real": (fig_real_rmse, fig_rollouts),
     "table_vi": (fig_table_vi,),
     "faults": (fig_faults,),
     "soak": (fig_soak,),
     "study": (fig_study,),
+    "study_heading": (fig_heading, fig_study),
+    "study_output_form": (fig_output_form,),
 }
 EXTRA = {
     "table_iv_real": real_markdown,
     "table_vi": table_vi_markdown,
     "faults": faults_markdown,
     "soak": soak_markdown,
+    "study_heading": heading_markdown,
+    "study_output_form": output_form_markdown,
 }
 CLAIMS = {
     "table_iv_real": claims_real,
@@ -505,4 +724,6 @@ CLAIMS = {
     "faults": claims_faults,
     "soak": claims_soak,
     "study": claims_study,
+    "study_heading": claims_heading,
+    "study_output_form": claims_output_form,
 }

@@ -384,7 +384,7 @@ def _section_doc(name: str) -> str | None:
 
     if name in CUSTOM:
         module = importlib.import_module(CUSTOM[name][0].split(":")[0])
-        if name in ("soak", "study"):  # one module holds both: the function's own docstring
+        if CUSTOM[name][0].startswith("almpc.reproduce.own:"):  # one module holds several: the function's
             return getattr(module, CUSTOM[name][0].split(":")[1]).__doc__
         return module.__doc__
     if name in ("faults", "soak"):

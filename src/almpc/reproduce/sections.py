@@ -58,6 +58,17 @@ SECTIONS = {
                                       "patience": 1, "per_family": 2}},
               {"params": {"variants": ("mse", "huber_c1", "cauchy_c1", "discrete_f0.25", "discrete_f0.5",
                                        "continuous_f0.25", "continuous_f0.5", "continuous_f1")}}),
+    # full: docs/beyond_paper.md's run (all six families, 300 epochs, patience 30, seed 0; --seeds N for more)
+    "study_heading": ("beyond the paper", "Heading vs world frame, leave one family out (NanoBench)",
+                      "study_heading",
+                      {"seeds": 1, "params": {"families": ("circle", "trefoil"), "epochs": 3, "patience": 0,
+                                              "per_family": 2, "horizons": (0.1, 0.5)}},
+                      {"seeds": 1, "params": {"epochs": 300, "patience": 30, "horizons": (0.1, 0.5, 1.0)}}),
+    # full: docs/models.md's budget (100 epochs, patience 30), all 68 segments, 3 seeds
+    "study_output_form": ("beyond the paper", "Output form: residual, direct, continuous-time (NanoBench)",
+                          "study_output_form",
+                          {"seeds": 1, "params": {"epochs": 3, "patience": 0, "per_family": 2}},
+                          {"params": {"epochs": 100, "patience": 30}}),
 }
 # Sections that are not an `almpc experiment`: name -> (run "module:function", command "module:function").
 # run(cfg, engine, log) -> rows of one seed; command(cfg) -> the command line(s) behind the section.
@@ -68,6 +79,9 @@ CUSTOM = {
     "table_vi": ("almpc.reproduce.table_vi:run_table_vi", "almpc.reproduce.table_vi:command"),
     "soak": ("almpc.reproduce.own:run_soak_section", "almpc.reproduce.own:soak_command"),
     "study": ("almpc.reproduce.own:run_study_section", "almpc.reproduce.own:study_command"),
+    "study_heading": ("almpc.reproduce.own:run_heading_section", "almpc.reproduce.own:heading_command"),
+    "study_output_form": ("almpc.reproduce.own:run_output_form_section",
+                          "almpc.reproduce.own:output_form_command"),
 }
 DETERMINISTIC = ("table_iv_real",)  # no seed enters: one run, whatever --seeds says
 SECTION_NAMES = tuple(SECTIONS)
