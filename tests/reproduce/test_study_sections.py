@@ -235,3 +235,20 @@ def test_study_output_form_rows_equal_almpc_study_output_form(tiny_nb, tmp_path,
     assert result.command == ("almpc study output_form --data " + str(tiny_nb)
                               + " --vehicle crazyflie --epochs 1 --patience 0 --seed 0 --json")
     _report_draws(tmp_path, result, 1, "residual vs the other form")
+
+
+def test_a_failing_fold_command_fails_its_task_with_the_message(tmp_path):
+    """The in-process runner turns argparse's exit into a ValueError naming the command (a SystemExit
+    would stop the whole run), and a held-out family that is not in the data is named."""
+    from almpc.reproduce.own import _almpc_in_process, heading_fold
+
+    with pytest.raises(ValueError, match="almpc train --loss nope: bad arguments"):
+        _almpc_in_process("train", "--loss", "nope", log=None)
+    csv = tmp_path / "B2_circle_fast_rep1.csv"
+    csv.write_text("t\n0\n")
+    budget = {"epochs": 1, "patience": 0, "seed": 0, "dt": 0.01, "loss": "cauchy", "loss_scale": 1.0,
+              "horizons": [0.1]}
+    with pytest.raises(ValueError, match="study_heading families: 'oval' not in \\['circle'\\]"):
+        heading_fold([str(csv)], "oval", "world", budget)
+    with pytest.raises(ValueError, match="frames: expected names from"):
+        heading_fold([str(csv)], "circle", "body", budget)

@@ -240,13 +240,21 @@ def heading_train_args(budget: dict) -> list[str]:
 
 
 def _almpc_in_process(*args: str, log, ok_codes: tuple[int, ...] = (0,)) -> None:
-    """:func:`almpc.evaluation.lofo.almpc` without the subprocess: the command in this process (its
-    CPU time is the task's; numpy/torch already imported by the worker)."""
-    from almpc.cli import main
+    """:func:`almpc.evaluation.lofo.almpc` without the subprocess: the command's own function in this
+    process (its CPU time is the task's; numpy/torch already imported by the worker). Its errors
+    propagate with their message (the task fails with it), as does an exit code not in ``ok_codes``."""
+    import shlex
 
-    code = main(list(args))
+    from almpc.cli import build_parser
+
+    try:
+        parsed = build_parser().parse_args(list(args))
+    except SystemExit as err:  # argparse: a bad option of the study's own command line
+        raise ValueError(f"almpc {shlex.join(args)}: bad arguments (exit {err.code})") from None
+    parsed.command_line = shlex.join(["almpc", *args])  # as almpc.cli.main: the models' provenance
+    code = int(parsed.func(parsed) or 0)
     if code not in ok_codes:
-        raise RuntimeError(f"almpc {' '.join(args)} failed (exit {code}; its error is on stderr)")
+        raise RuntimeError(f"almpc {shlex.join(args)} failed (exit {code})")
 
 
 def heading_fold(files: list[str], family: str, frame: str, budget: dict) -> dict:
