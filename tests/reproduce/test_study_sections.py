@@ -34,7 +34,10 @@ class RecordingEngine:
     """Stands in for the Engine: records every call task, answers it with ``answer(kwargs)``."""
 
     def __init__(self, answer):
-        self.calls, self.answer = [], answer
+        self.calls, self.answer, self.cpu = [], answer, 0.0
+
+    def add_cpu(self, cpu):
+        self.cpu += cpu
 
     def call(self, function, kwargs, files=(), label="", local=False):
         self.calls.append({"function": function, "kwargs": kwargs, "files": tuple(files), "label": label})
@@ -47,6 +50,7 @@ class RecordingEngine:
 def _heading_answer(kwargs):
     e = {"v_rmse": 0.1, "w_rmse": 0.2, "windows": 5, "diverged": 0}
     return {"family": kwargs["family"], "frame": kwargs["frame"], "flights": 2, "fold_s": 1.0,
+            "subprocess_cpu_s": 2.0,
             "train": {"epochs_run": 3, "best_epoch": 3, "train_flights": 8, "val_flights": 2},
             "models": {m: {str(h): e for h in kwargs["budget"]["horizons"]}
                        for m in ("discrete", "constant_velocity", "physics")}}
@@ -77,6 +81,7 @@ def test_study_heading_tasks_quick_and_full(quick, tmp_path):
     assert [(c["kwargs"]["family"], c["kwargs"]["frame"]) for c in engine.calls] == [
         (f, frame) for f in fams for frame in ("world", "heading")]
     assert {c["function"] for c in engine.calls} == {"almpc.reproduce.own:heading_fold"}
+    assert engine.cpu == 2.0 * len(engine.calls)  # the folds' subprocesses, counted for the section
     budget = engine.calls[0]["kwargs"]["budget"]
     assert budget == {"epochs": 3 if quick else 300, "patience": 0 if quick else 30, "seed": 0, "dt": 0.01,
                       "loss": "cauchy", "loss_scale": 1.0,
@@ -184,18 +189,19 @@ def test_output_form_claims_follow_the_relative_rule():
     assert len(X.claims_output_form(only, [only])) == 3  # no continuous row: no claim about it
 
 
-@pytest.mark.slow  # trainings (and, for lofo, two almpc subprocesses)
+@pytest.mark.slow  # trainings, four almpc subprocesses
 def test_study_heading_rows_equal_almpc_study_lofo(tiny_nb, tmp_path):
-    """The section's rows (the fold run in the worker's process) are the numbers of `almpc study lofo
-    --kinds discrete --no-identify --discrete-args "--frame heading"` (its `almpc train` and
-    `almpc evaluate-prediction` subprocesses) on the same flights and budget, exactly; the report
-    draws both figures."""
+    """The section's rows are the numbers of `almpc study lofo --kinds discrete --no-identify
+    --discrete-args "--frame heading"` on the same flights and budget, exactly; the subprocesses' CPU
+    time is counted for the section; the report draws both figures."""
     from almpc.cli import main
 
     params = {"data": str(tiny_nb), "families": ("oval",), "frames": ("heading",), "epochs": 1,
               "patience": 0, "horizons": (0.1, 0.5)}
     done, result = _run(tmp_path / "r", "study_heading", {"params": params, "seeds": 1})
     assert done["counts"] == {"cached": 0, "new": 1, "failed": 0}
+    fold = result.flights[0][0]["result"]["folds"][0]
+    assert fold["subprocess_cpu_s"] > 0.5 and result.cpu_s >= fold["subprocess_cpu_s"]  # imports alone
     out = tmp_path / "lofo"
     assert main(["study", "lofo", "--data", str(tiny_nb), "--out", str(out), "--families", "oval",
                  "--kinds", "discrete", "--no-identify", "--horizons", "0.1,0.5", "--discrete-args",
@@ -215,7 +221,7 @@ def test_study_heading_rows_equal_almpc_study_lofo(tiny_nb, tmp_path):
     _report_draws(tmp_path, result, 2, "Verdicts, fixed before the run")
 
 
-@pytest.mark.slow  # trainings (and, for lofo, two almpc subprocesses)
+@pytest.mark.slow  # six trainings
 def test_study_output_form_rows_equal_almpc_study_output_form(tiny_nb, tmp_path, capsys):
     """One task per variant gives the rows of `almpc study output_form --json` (all variants in one
     process) on the same flights and budget, exactly (the training wall time aside)."""
@@ -237,13 +243,11 @@ def test_study_output_form_rows_equal_almpc_study_output_form(tiny_nb, tmp_path,
     _report_draws(tmp_path, result, 1, "residual vs the other form")
 
 
-def test_a_failing_fold_command_fails_its_task_with_the_message(tmp_path):
-    """The in-process runner turns argparse's exit into a ValueError naming the command (a SystemExit
-    would stop the whole run), and a held-out family that is not in the data is named."""
-    from almpc.reproduce.own import _almpc_in_process, heading_fold
+def test_a_bad_fold_is_named(tmp_path):
+    """A held-out family that is not in the data, or a frame that does not exist, fails the task with
+    a line naming it."""
+    from almpc.reproduce.own import heading_fold
 
-    with pytest.raises(ValueError, match="almpc train --loss nope: bad arguments"):
-        _almpc_in_process("train", "--loss", "nope", log=None)
     csv = tmp_path / "B2_circle_fast_rep1.csv"
     csv.write_text("t\n0\n")
     budget = {"epochs": 1, "patience": 0, "seed": 0, "dt": 0.01, "loss": "cauchy", "loss_scale": 1.0,

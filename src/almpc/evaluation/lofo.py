@@ -80,9 +80,8 @@ def run_family(data: Path, family: str, others: list[Path], out: Path, train_arg
     -> ``almpc evaluate-prediction``'s JSON (also kept as ``out/family/evaluation.json``).
 
     ``runner(*almpc_args, log=, ok_codes=)`` runs one ``almpc`` command (default :func:`almpc`: a
-    subprocess); the evaluation is read from the ``--out`` folder it writes, so a runner that calls
-    :func:`almpc.cli.main` in its own process gives the same result (``almpc reproduce``'s
-    ``study_heading`` section does).
+    subprocess); the evaluation is read from the ``--out`` folder it writes, not from stdout, so a
+    runner need not capture it.
     """
     run = runner or almpc
     bad = [k for k in kinds if k not in KINDS]

@@ -341,6 +341,12 @@ class Engine:
         with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, len(items))) as pool:
             return list(pool.map(run, items))
 
+    def add_cpu(self, cpu: float) -> None:
+        """Count ``cpu`` seconds a task reports beyond its own process (subprocesses it ran, which
+        ``time.process_time()`` does not see) for the calling thread's section."""
+        with self._lock:
+            self._add_cpu(cpu)
+
     def _add_cpu(self, cpu: float) -> None:
         name = self.section
         self.cpu_s[name] = self.cpu_s.get(name, 0.0) + float(cpu)

@@ -8,8 +8,8 @@ faults``, every flight one task).
 - study: one call task per (held-out family, variant, seed): load the NanoBench flights, split the
   pool of the other families as ``almpc train`` does, train, evaluate on the held-out family;
 - study_heading: one call task per (held-out family, frame, seed): ``almpc study lofo``'s fold
-  (:func:`almpc.evaluation.lofo.run_family`) with the discrete model in the world or heading frame,
-  its ``almpc train`` / ``almpc evaluate-prediction`` run in the worker's process;
+  (:func:`almpc.evaluation.lofo.run_family`, its ``almpc train`` and ``almpc evaluate-prediction``
+  subprocesses) with the discrete model in the world or heading frame;
 - study_output_form: one call task per (variant, seed): ``almpc study output_form``'s training and
   evaluation of one output form (:func:`almpc.experiments.studies.output_form.run_output_form`).
 
@@ -239,29 +239,15 @@ def heading_train_args(budget: dict) -> list[str]:
             f"{budget['loss_scale']:g}", "--threads", "1"]
 
 
-def _almpc_in_process(*args: str, log, ok_codes: tuple[int, ...] = (0,)) -> None:
-    """:func:`almpc.evaluation.lofo.almpc` without the subprocess: the command's own function in this
-    process (its CPU time is the task's; numpy/torch already imported by the worker). Its errors
-    propagate with their message (the task fails with it), as does an exit code not in ``ok_codes``."""
-    import shlex
-
-    from almpc.cli import build_parser
-
-    try:
-        parsed = build_parser().parse_args(list(args))
-    except SystemExit as err:  # argparse: a bad option of the study's own command line
-        raise ValueError(f"almpc {shlex.join(args)}: bad arguments (exit {err.code})") from None
-    parsed.command_line = shlex.join(["almpc", *args])  # as almpc.cli.main: the models' provenance
-    code = int(parsed.func(parsed) or 0)
-    if code not in ok_codes:
-        raise RuntimeError(f"almpc {shlex.join(args)} failed (exit {code})")
-
-
 def heading_fold(files: list[str], family: str, frame: str, budget: dict) -> dict:
     """(on a worker) One fold of ``almpc study lofo --kinds discrete --no-identify --discrete-args
-    "--frame FRAME"``: train the discrete model on every family of ``files`` but ``family``, evaluate
-    on ``family`` -> ``{"family", "frame", "flights", "train": {...}, "models": {model: {horizon:
-    {"v_rmse", "w_rmse", "windows", "diverged"}}}}`` (``constant_velocity`` and ``physics`` too)."""
+    "--frame FRAME"`` (its :func:`~almpc.evaluation.lofo.run_family`: ``almpc train`` and ``almpc
+    evaluate-prediction`` as subprocesses): train the discrete model on every family of ``files`` but
+    ``family``, evaluate on ``family`` -> ``{"family", "frame", "flights", "train": {...}, "models":
+    {model: {horizon: {"v_rmse", "w_rmse", "windows", "diverged"}}}, "subprocess_cpu_s"}``
+    (``constant_velocity`` and ``physics`` too; the CPU seconds of the two subprocesses, which the
+    engine's per-task clock does not see)."""
+    import os
     import time
 
     from almpc.evaluation.lofo import families_in, link_folder, run_family
@@ -269,7 +255,7 @@ def heading_fold(files: list[str], family: str, frame: str, budget: dict) -> dic
 
     if frame not in HEADING_FRAMES:
         raise ValueError(f"study_heading frames: expected names from {HEADING_FRAMES}, got {frame!r}")
-    start = time.perf_counter()
+    start, children = time.perf_counter(), os.times()
     with tempfile.TemporaryDirectory() as tmp:
         data = link_folder(Path(tmp) / "data", [Path(f) for f in files])
         fams = families_in(data)
@@ -279,14 +265,17 @@ def heading_fold(files: list[str], family: str, frame: str, budget: dict) -> dic
         horizons = ",".join(f"{float(h):g}" for h in budget["horizons"])
         result = run_family(data, family, others, Path(tmp) / "out", heading_train_args(budget), horizons,
                             log=lambda _: None, discrete_args=("--frame", frame), kinds=("discrete",),
-                            identify=False, runner=_almpc_in_process)
+                            identify=False)
         prov = read_header(Path(tmp) / "out" / family / "discrete.npz")["provenance"]
+    now = os.times()
     keep = ("v_rmse", "w_rmse", "windows", "diverged")
     return {
         "family": family,
         "frame": frame,
         "flights": result["flights"],
         "fold_s": time.perf_counter() - start,
+        "subprocess_cpu_s": (now.children_user - children.children_user)
+        + (now.children_system - children.children_system),
         "train": {"epochs_run": prov["metrics"]["epochs_run"], "best_epoch": prov["metrics"]["best_epoch"],
                   "train_flights": len(prov["config"]["train_flights"]),
                   "val_flights": len(prov["config"]["val_flights"])},
@@ -334,6 +323,8 @@ def run_heading_section(cfg, engine, log: list) -> list[dict]:
         )
 
     done = engine.map_threads(one, folds)
+    for r in done:  # the trainings and evaluations ran in subprocesses of the tasks (new or cached)
+        engine.add_cpu(r.get("subprocess_cpu_s", 0.0))
     log.append({"label": f"study_heading_s{cfg.seed}", "controller": "", "scenario": "", "reference": "",
                 "options": {}, "result": {"folds": done}})
     rows, baseline = [], {}
