@@ -159,10 +159,11 @@ class ActiveLearningOptions:
             over one transition (``sqrt 2`` times each block's std).
         kalman_tracking_time: [s] the Kalman bias's steady-state time constant; None: ``horizon``.
         kalman_memory, kalman_prior_std, kalman_weight_fraction, kalman_clip, kalman_noise_window,
-        kalman_extrapolation_power:
+        kalman_extrapolation_power, kalman_adapt_window, kalman_adapt_false_alarm:
             Kalman options ``memory`` [s] (None: from the tracking time), ``prior_std`` [normalised],
-            ``weight_fraction``, ``innovation_clip`` [std], ``noise_window`` [s] and
-            ``extrapolation_power`` (KalmanLastLayer; defaults and their rules there).
+            ``weight_fraction``, ``innovation_clip`` [std], ``noise_window`` [s],
+            ``extrapolation_power``, ``adapt_window`` [s] (None: off; the innovation-adaptive
+            covariance) and ``adapt_false_alarm`` (KalmanLastLayer; defaults and their rules there).
         alpha, kappa, beta: unscented-transform parameters.
         estimate_std: UT prior std per block (p [m], v [m/s], theta [rad], w [rad/s]).
         max_ratio: clip of each uncertainty-aware weight relative to its base.
@@ -213,6 +214,8 @@ class ActiveLearningOptions:
     kalman_gain_lock: str = "none"
     kalman_clip: float | None = 3.0
     kalman_extrapolation_power: float = 2.0
+    kalman_adapt_window: float | None = None
+    kalman_adapt_false_alarm: float = 1e-4
     alpha: float = 1e-3
     kappa: float = 1.0
     beta: float = 2.0
@@ -292,6 +295,10 @@ def _check_kalman_options(opt: ActiveLearningOptions) -> None:
         ("kalman_noise_window", opt.kalman_noise_window is None or _positive(opt.kalman_noise_window),
          "> 0 s or None"),
         ("kalman_gain_lock", opt.kalman_gain_lock in GAIN_LOCKS, f"one of {GAIN_LOCKS}"),
+        ("kalman_adapt_window", opt.kalman_adapt_window is None or _finite_positive(opt.kalman_adapt_window),
+         "finite > 0 s or None"),
+        ("kalman_adapt_false_alarm", _positive(opt.kalman_adapt_false_alarm)
+         and opt.kalman_adapt_false_alarm < 1, "in (0, 1)"),
     )
     for name, ok, expected in checks:
         if not ok:
@@ -420,6 +427,8 @@ class ActiveLearningMPC:
                                            noise_window=opt.kalman_noise_window,
                                            gain_lock=opt.kalman_gain_lock,
                                            extrapolation_power=opt.kalman_extrapolation_power,
+                                           adapt_window=opt.kalman_adapt_window,
+                                           adapt_false_alarm=opt.kalman_adapt_false_alarm,
                                            forward=forward, output=output, compiled=opt.compiled,
                                            guard=guard)
         if opt.epistemic and not callable(getattr(self.learner, "epistemic_covariance", None)):

@@ -1050,6 +1050,107 @@ def output_noise_std(v_rmse: float, attitude_rmse_rad: float, w_rmse: float) -> 
     return np.array([v_rmse] * 3 + [q] * 4 + [w_rmse] * 3, float)
 
 
+class InnovationMonitor:
+    """Windowed test of the Kalman filter's normalised innovations squared (NIS) against their own
+    stationary level, per output.
+
+    Each update adds ``nis_j = nu_j^2 / S_j`` (innovation ``nu`` before the clip, predicted variance
+    ``S_j = phi~^T P_j phi~ + r_j``); every ``window`` updates the block's mean ``m_j`` is tested and
+    the block cleared. The test is relative: ``R_j = m_j / B_j`` against ``B_j``, the mean NIS of the
+    blocks before it (their running mean, an exponential one over ``baseline`` updates once that many
+    were seen). A filter whose noise model is right has ``nis ~ chi^2(1)`` and ``B -> 1``, and the
+    ratio of the two means is ``F(d, d_B)``-distributed, ``d = window / lag`` and ``d_B`` the
+    baseline's samples over ``lag`` (``lag`` consecutive transitions overlap, so a block holds
+    ``window / lag`` independent samples: conservative for independent innovations); the test
+    rejects above the ``1 - false_alarm`` quantile. Relative because the offline noise a filter is
+    given need not be its closed-loop level (measured on the shipped model in hover: mean NIS
+    0.02-0.08, docs/active_learning.md), and what signals a changed world is a rise of the
+    innovations above the filter's own level. The baseline takes each block's mean capped at the
+    threshold times ``B`` (an alarm moves it no more than a block at the limit): a lasting rise of
+    the noise becomes the new level within about ``baseline`` updates.
+
+    Args:
+        n_out: outputs (10).
+        window: updates per block (>= lag).
+        lag: transitions per model step (>= 1).
+        false_alarm: in (0, 1), the test's size per output and block.
+        baseline: updates of the baseline's memory (>= window).
+
+    Counters since :meth:`reset`: ``tests`` (outputs x blocks tested), ``alarms`` (rejected).
+    """
+
+    def __init__(self, n_out: int, window: int, lag: int, false_alarm: float, baseline: int):
+        if int(window) != window or window < lag:
+            raise ValueError(f"window: expected an integer number of updates >= lag ({lag}), got {window}")
+        if not 0 < false_alarm < 1:
+            raise ValueError(f"false_alarm: expected in (0, 1), got {false_alarm!r}")
+        if int(baseline) != baseline or baseline < window:
+            raise ValueError(f"baseline: expected an integer number of updates >= window ({window}), "
+                             f"got {baseline}")
+        self.n_out, self.window, self.lag = int(n_out), int(window), int(lag)
+        self.false_alarm = float(false_alarm)
+        self.dof = self.window / self.lag
+        self.max_blocks = max(1, int(baseline) // self.window)  # the baseline's memory in blocks
+        self._thresholds: dict[int, float] = {}
+        self.reset()
+
+    def reset(self) -> None:
+        self._sum = np.zeros(self.n_out)
+        self._count = 0
+        self._blocks = 0
+        self.level = np.ones(self.n_out)  # B (n_out,): the baseline mean NIS
+        self.tests = 0
+        self.alarms = 0
+
+    def threshold(self, blocks: int) -> float:
+        """The ``1 - false_alarm`` quantile of ``F(d, blocks d)`` (a baseline of ``blocks`` blocks)."""
+        if blocks not in self._thresholds:
+            from scipy.stats import f
+
+            self._thresholds[blocks] = float(f.ppf(1.0 - self.false_alarm, self.dof, blocks * self.dof))
+        return self._thresholds[blocks]
+
+    def add(self, nis) -> tuple[np.ndarray, np.ndarray] | None:
+        """Add one update's ``nis (n_out,)``; at the end of a block with a baseline before it return
+        ``(alarm (n_out,) bool, ratio (n_out,))`` (``R = m / B``) and clear it, else None."""
+        self._sum += nis
+        self._count += 1
+        if self._count < self.window:
+            return None
+        mean = self._sum / self._count
+        self._sum = np.zeros(self.n_out)
+        self._count = 0
+        if self._blocks == 0:  # the first block is the baseline
+            self.level = np.maximum(mean, 1e-300)
+            self._blocks = 1
+            return None
+        blocks = min(self._blocks, self.max_blocks)
+        thr = self.threshold(blocks)
+        ratio = mean / self.level
+        alarm = ratio > thr
+        self.tests += self.n_out
+        self.alarms += int(np.sum(alarm))
+        self._blocks += 1
+        weight = 1.0 / min(self._blocks, self.max_blocks)
+        capped = np.minimum(mean, thr * self.level)
+        self.level = np.maximum(self.level + weight * (capped - self.level), 1e-300)
+        return alarm, ratio
+
+
+def inflation_toward_prior(P, P0_diag, phi_t, S, ratio, tiny: float) -> float:
+    """Covariance matching (Mehra) bounded by the prior, for one output: the ``beta`` in [0, 1] of
+    ``P' = (1 - beta) P + beta diag(P0)`` that makes the predicted innovation variance at ``phi_t``
+    ``ratio`` times ``S`` (the rise of the innovations the last block showed, :class:`InnovationMonitor`),
+    ``beta = (ratio - 1) S / phi~^T (P0 - P) phi~``, clipped to [0, 1] (1: back to the prior, the
+    filter's state at ``t = 0``; 0 when ``phi~^T (P0 - P) phi~ <= tiny``: already at the prior, or
+    ``ratio <= 1``). ``P (n, n)`` with ``P <= diag(P0)`` (Loewner), so ``P'`` stays between ``P`` and
+    the prior."""
+    headroom = float(phi_t @ (P0_diag * phi_t) - phi_t @ P @ phi_t)
+    if headroom <= tiny or not ratio > 1.0:
+        return 0.0
+    return min(1.0, (ratio - 1.0) * float(S) / headroom)
+
+
 class KalmanLastLayer(_PosteriorLastLayer):
     """Kalman filter on the last layer (beyond the paper): the weights are the state, a
     mean-reverting random walk their dynamics, each transition's normalised target a measurement.
@@ -1108,7 +1209,21 @@ class KalmanLastLayer(_PosteriorLastLayer):
       ``extrapolated_updates``; 0 turns it off;
     * ``noise_window = None`` (off): with a window [s], ``r_j = max(floor, mean(nu^2 - phi~^T P_j
       phi~))`` over that window of innovations ``nu`` (innovation-based noise estimate; the floor is
-      the rule above).
+      the rule above);
+    * ``adapt_window = None`` (off): innovation-adaptive covariance. Every ``adapt_window`` [s] the
+      mean normalised innovation squared ``nu_j^2 / S_j`` of each output is tested against the
+      filter's own level of the last ``adapt_baseline`` [s] (:class:`InnovationMonitor`: an F test of
+      size ``adapt_false_alarm`` per output and window, the ``lag`` overlap counted as ``window /
+      lag`` independent samples). An output whose test rejects (the world changed faster than the
+      process noise allows: a payload, a wind step) has its covariance moved toward the prior,
+      ``P_j <- (1 - beta) P_j + beta P0_j``, with ``beta`` the covariance-matching factor that makes
+      the predicted innovation variance at the current features the block's rise ``R_j`` times
+      ``S_j`` (:func:`inflation_toward_prior`, at most 1: the prior), before that transition's
+      measurement update: the filter then re-converges from (at most) its prior, as from ``t = 0``.
+      ``P`` never exceeds ``P0`` (it stays between ``P`` and the prior), and in stationary flight the
+      measurement updates and the mean reversion bring it back to its steady state with no decay
+      parameter of their own. Counted: ``innovation_tests``,
+      ``innovation_alarms``, ``covariance_inflations`` (alarms with ``beta > 0``); ``last_nis (10,)``.
 
     Args:
         model: the offline model; its last layer is the prior mean (not mutated).
@@ -1122,6 +1237,10 @@ class KalmanLastLayer(_PosteriorLastLayer):
             :func:`reference_features` (relative to the bias's).
         innovation_clip: > 0 or None (off), innovations are limited to this many predicted stds.
         noise_window: [s] > 0 or None (off), window of the innovation-based noise estimate.
+        adapt_window: [s] > 0 or None (off), block of the innovation test (rule above); at least one
+            model step (``lag`` updates).
+        adapt_false_alarm: in (0, 1), the innovation test's size per output and block.
+        adapt_baseline: [s] > 0, memory of the innovation test's baseline level (at least one block).
         extrapolation_power: finite >= 0, exponent of the noise scale ``rho`` (rule above; 0: off).
         gain_lock: "none" (default), "collective" or "all": after each update, condition the filter
             on the model's input gain ``W dphi/du d`` at the transition being unchanged (noise-free
@@ -1137,6 +1256,8 @@ class KalmanLastLayer(_PosteriorLastLayer):
                  prior_std: float = 1.0, weight_fraction: float = 0.01, innovation_clip: float | None = 3.0,
                  noise_window: float | None = None, gain_lock: str = "none",
                  extrapolation_power: float = 2.0,
+                 adapt_window: float | None = None, adapt_false_alarm: float = 1e-4,
+                 adapt_baseline: float = 5.0,
                  forward=None, output=None, compiled: bool = False, guard: GuardRails | None = GuardRails()):
         noise_std, n_out = np.asarray(noise_std, float), model.output_std.size
         if noise_std.shape != (n_out,) or not np.all(np.isfinite(noise_std) & (noise_std > 0)):
@@ -1199,8 +1320,25 @@ class KalmanLastLayer(_PosteriorLastLayer):
         self._hidden = (tuple(np.ascontiguousarray(w) for w in model.weights[:-1]),
                         tuple(np.ascontiguousarray(b) for b in model.biases[:-1]))
         self._lock_tiny = 1e-12 * float(self._P0.max())
+        self._monitor = self._make_monitor(adapt_window, adapt_false_alarm, adapt_baseline, dt_update)
+        self.adapt_window = None if adapt_window is None else float(adapt_window)
+        self.adapt_false_alarm, self.adapt_baseline = float(adapt_false_alarm), float(adapt_baseline)
         self._guard = _make_guard(guard)
         self.reset()
+
+    def _make_monitor(self, adapt_window, false_alarm, baseline, dt_update) -> InnovationMonitor | None:
+        """The :class:`InnovationMonitor` of ``adapt_window`` [s] (None: off), checked."""
+        if not (math.isfinite(baseline) and baseline > 0):
+            raise ValueError(f"adapt_baseline: expected a finite value > 0 s, got {baseline!r}")
+        if adapt_window is None:
+            return None
+        if not (math.isfinite(adapt_window) and adapt_window > 0):
+            raise ValueError(f"adapt_window: expected a finite value > 0 s or None, got {adapt_window!r}")
+        if not 0 < false_alarm < 1:
+            raise ValueError(f"adapt_false_alarm: expected in (0, 1), got {false_alarm!r}")
+        window = max(self.lag, int(round(adapt_window / dt_update)))
+        return InnovationMonitor(self.model.output_std.size, window, self.lag, false_alarm,
+                                 max(window, int(round(baseline / dt_update))))
 
     def _lock_basis(self, x, u) -> np.ndarray:
         """``(H, k)`` orthonormal feature directions whose gain the lock keeps (:func:`gain_lock_basis`)."""
@@ -1215,6 +1353,10 @@ class KalmanLastLayer(_PosteriorLastLayer):
         self._P = np.stack([np.diag(p) for p in self._P0])
         self.innovations_clipped = 0
         self.extrapolated_updates = 0
+        self.covariance_inflations = 0
+        self.last_nis = None
+        if self._monitor is not None:
+            self._monitor.reset()
         self.noise_variance = self.noise_floor.copy()
         self._r_est = self.noise_floor.copy()
         self.last_target = None
@@ -1262,6 +1404,35 @@ class KalmanLastLayer(_PosteriorLastLayer):
         var = np.einsum("h,jhg,g->j", phi_t, self._P, phi_t)
         return np.diag(var * self.model.output_std**2)
 
+    @property
+    def innovation_tests(self) -> int:
+        """Output x window innovation tests since :meth:`reset` (0 when ``adapt_window`` is None)."""
+        return 0 if self._monitor is None else self._monitor.tests
+
+    @property
+    def innovation_alarms(self) -> int:
+        """Innovation tests that rejected since :meth:`reset` (each an output's window)."""
+        return 0 if self._monitor is None else self._monitor.alarms
+
+    def _adapt(self, theta, P, phi_t, target, r_used) -> None:
+        """The innovation-adaptive step (``adapt_window``) on the predicted ``(theta, P)``, ``P``
+        changed in place: this transition's NIS into the monitor, and at a rejected window the
+        covariance of that output moved toward the prior (class docstring)."""
+        Pphi = np.einsum("jhg,g->jh", P, phi_t)
+        S = r_used + Pphi @ phi_t                               # (10,) predicted innovation variance
+        nu = target - theta @ phi_t                             # before the clip
+        self.last_nis = nu * nu / S
+        verdict = self._monitor.add(self.last_nis)
+        if verdict is None:
+            return
+        alarm, ratio = verdict
+        for j in np.flatnonzero(alarm):
+            beta = inflation_toward_prior(P[j], self._P0[j], phi_t, S[j], ratio[j], self._lock_tiny)
+            if beta > 0:
+                P[j] *= 1.0 - beta
+                P[j][np.diag_indices_from(P[j])] += beta * self._P0[j]
+                self.covariance_inflations += 1
+
     def observe(self, x_prev, u_prev, x_now, *, trusted: bool = True) -> float:
         """One filter step; returns the forward error before it (guard rails: as SGDLastLayer.observe)."""
         x_prev, u_prev, x_now = _check_transition(x_prev, u_prev, x_now)
@@ -1293,6 +1464,8 @@ class KalmanLastLayer(_PosteriorLastLayer):
                                  transition_in_heading_frame(x_prev, x_now))
             target = _target_compiled(x_prev_n, x_now_n, theta @ phi_t, m.output_mean, m.output_std,
                                       m.residual)
+            if self._monitor is not None:
+                self._adapt(theta, P, phi_t, target, r_used)
             r_work = r_used.copy()
             self.innovations_clipped += _kalman_update_compiled(theta, P, phi_t, target, r_work,
                                                                 clip, self._r_est, self.noise_floor * rho,
@@ -1305,6 +1478,8 @@ class KalmanLastLayer(_PosteriorLastLayer):
             P = (a * a)[:, :, None] * P + (1.0 - a * a)[:, :, None] * np.stack([np.diag(p) for p in self._P0])
             before = theta
             target = normalised_target(m, x_prev, x_now, theta @ phi_t)
+            if self._monitor is not None:
+                self._adapt(theta, P, phi_t, target, r_used)
             Pphi = P @ phi_t                                       # (10, n)
             nu = target - theta @ phi_t
             if self._alpha > 0:
