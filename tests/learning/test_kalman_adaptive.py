@@ -13,6 +13,7 @@ from scipy.stats import f as f_dist
 from almpc.learning.online import (
     InnovationMonitor,
     KalmanLastLayer,
+    bias_inflation,
     inflation_toward_prior,
     normalised_target,
 )
@@ -117,14 +118,34 @@ def test_the_inflation_matches_the_rise_and_stays_between_p_and_the_prior():
     assert inflation_toward_prior(np.diag(P0), P0, phi_t, S, 5.0, 1e-12) == 0.0  # already at the prior
 
 
-def _step_stream(seed, adapt, n_before=1000, n_after=300, offset=0.04, compiled=False):
+def test_the_bias_inflation_matches_the_rise_and_stops_at_the_prior():
+    rng = np.random.default_rng(42)
+    n = 6
+    P0 = rng.uniform(0.5, 2.0, n)
+    A = rng.standard_normal((n, n)) * 0.3
+    P = 0.2 * np.diag(np.sqrt(P0)) @ np.linalg.inv(np.eye(n) + A @ A.T) @ np.diag(np.sqrt(P0))
+    S = 0.05
+    gamma = bias_inflation(P, P0, S, 1.5, 1e-12)
+    assert gamma == pytest.approx(0.5 * S, rel=1e-12)  # S' = S + gamma = 1.5 S
+    big = bias_inflation(P, P0, S, 1e6, 1e-12)  # capped where P + gamma e e^T touches the prior
+    e = np.eye(n)[-1]
+    lam = np.linalg.eigvalsh(np.diag(P0) - P - big * np.outer(e, e))
+    assert big < 1e6 * S and abs(lam.min()) < 1e-9 and lam.min() > -1e-12
+    assert bias_inflation(P, P0, S, 0.8, 1e-12) == 0.0
+    P_w = P.copy()
+    P_w[-1, :], P_w[:, -1] = 0.0, 0.0
+    P_w[-1, -1] = P0[-1]  # the bias already at its prior, uncorrelated: nothing left to inflate
+    assert bias_inflation(P_w, P0, S, 5.0, 1e-12) <= 1e-12
+
+
+def _step_stream(seed, adapt, n_before=1000, n_after=300, offset=0.04, compiled=False, inflate="prior"):
     """Lag 1, default tracking (1 s = 100 updates); v_x's truth steps by ``offset`` [m/s] (20 noise
     stds) at ``n_before``. Returns the learner and v_x's prediction error [normalised] per update
     after the step (at that update's features, after its update)."""
     rng = np.random.default_rng(seed)
     model = random_model(rng)
     learner = kalman(model, compiled, lag=1, guard=None, extrapolation_power=0.0,
-                     adapt_window=0.1 if adapt else None, adapt_false_alarm=1e-4)
+                     adapt_window=0.1 if adapt else None, adapt_false_alarm=1e-4, adapt_inflate=inflate)
     P0 = learner.prior_covariance
     inv_sqrt = np.stack([np.diag(1.0 / np.sqrt(np.diag(p))) for p in P0])
     errors, top = [], 0.0
@@ -149,12 +170,13 @@ def _settled_after(errors, band):
     return 0 if outside.size == 0 else int(outside[-1]) + 1
 
 
-def test_after_a_step_the_adaptive_filter_reconverges_within_two_windows_and_p_stays_below_the_prior():
+@pytest.mark.parametrize("inflate", ["prior", "bias"])
+def test_after_a_step_the_adaptive_filter_reconverges_within_two_windows_and_p_stays_below_the_prior(inflate):
     """Step of 2.0 normalised units (20 noise stds); band 0.3 (3 noise stds, 15 % of the step).
     Adaptive (window 10 updates): settled within 2 windows, 20 samples (measured: 9, the first
     window's end; seeds 35, 40, 41); the fixed filter (steady-state gain 0.01, innovations clipped
     at 3 predicted stds: it ramps at ~0.003 per update) not within 300. P <= P0 (Loewner) throughout."""
-    fast, e_fast, top_fast = _step_stream(35, adapt=True)
+    fast, e_fast, top_fast = _step_stream(35, adapt=True, inflate=inflate)
     slow, e_slow, top_slow = _step_stream(35, adapt=False)
     n_fast, n_slow = _settled_after(e_fast, 0.3), _settled_after(e_slow, 0.3)
     assert n_fast <= 20 and n_slow > 100, (n_fast, n_slow)
@@ -200,7 +222,8 @@ def test_reset_clears_the_adaptation_counters():
 @pytest.mark.parametrize("kw, field", [({"adapt_window": 0.0}, "adapt_window"),
                                        ({"adapt_window": float("inf")}, "adapt_window"),
                                        ({"adapt_window": 0.1, "adapt_false_alarm": 1.0}, "adapt_false_alarm"),
-                                       ({"adapt_baseline": -1.0}, "adapt_baseline")])
+                                       ({"adapt_baseline": -1.0}, "adapt_baseline"),
+                                       ({"adapt_inflate": "weights"}, "adapt_inflate")])
 def test_bad_adaptation_arguments_name_the_field(kw, field):
     model = random_model(np.random.default_rng(39))
     with pytest.raises(ValueError, match=field):
@@ -210,7 +233,8 @@ def test_bad_adaptation_arguments_name_the_field(kw, field):
 @pytest.mark.parametrize("field, value", [("kalman_adapt_window", 0.0),
                                           ("kalman_adapt_window", float("nan")),
                                           ("kalman_adapt_false_alarm", 0.0),
-                                          ("kalman_adapt_false_alarm", 1.0)])
+                                          ("kalman_adapt_false_alarm", 1.0),
+                                          ("kalman_adapt_inflate", "all")])
 def test_the_controller_options_check_the_adaptation_fields(field, value):
     from almpc.control.controllers import ActiveLearningOptions
 

@@ -1151,6 +1151,25 @@ def inflation_toward_prior(P, P0_diag, phi_t, S, ratio, tiny: float) -> float:
     return min(1.0, (ratio - 1.0) * float(S) / headroom)
 
 
+ADAPT_INFLATIONS = ("prior", "bias")
+
+
+def bias_inflation(P, P0_diag, S, ratio, tiny: float) -> float:
+    """Covariance matching along the bias only, for one output: the ``gamma >= 0`` of ``P' = P +
+    gamma e e^T`` (``e`` the bias's unit vector; ``phi~`` has 1 there, so the predicted innovation
+    variance grows by ``gamma``) that makes it ``ratio`` times ``S``, ``gamma = (ratio - 1) S``, at
+    most ``1 / e^T (P0 - P)^+ e``, the largest step with ``P' <= diag(P0)`` (Loewner; eigenvalues of
+    ``P0 - P`` below ``tiny`` are taken as ``tiny``, so ``P'`` exceeds the prior by at most ``tiny``).
+    The rise of the innovations is attributed to an offset (a force: mass, payload, wind), which
+    changes none of the model's Jacobians; the weights keep their covariance."""
+    if not ratio > 1.0:
+        return 0.0
+    lam, V = np.linalg.eigh(np.diag(P0_diag) - P)
+    c2 = V[-1] ** 2                                               # e's components on the eigenvectors
+    bound = 1.0 / float(np.sum(c2 / np.maximum(lam, tiny)))
+    return min((ratio - 1.0) * float(S), bound)
+
+
 class KalmanLastLayer(_PosteriorLastLayer):
     """Kalman filter on the last layer (beyond the paper): the weights are the state, a
     mean-reverting random walk their dynamics, each transition's normalised target a measurement.
@@ -1241,6 +1260,9 @@ class KalmanLastLayer(_PosteriorLastLayer):
             model step (``lag`` updates).
         adapt_false_alarm: in (0, 1), the innovation test's size per output and block.
         adapt_baseline: [s] > 0, memory of the innovation test's baseline level (at least one block).
+        adapt_inflate: "prior" (default: every parameter toward the prior, :func:`inflation_toward_prior`)
+            or "bias" (the bias's variance only, :func:`bias_inflation`: the weights, and with them
+            the model's Jacobians, keep their covariance).
         extrapolation_power: finite >= 0, exponent of the noise scale ``rho`` (rule above; 0: off).
         gain_lock: "none" (default), "collective" or "all": after each update, condition the filter
             on the model's input gain ``W dphi/du d`` at the transition being unchanged (noise-free
@@ -1257,7 +1279,7 @@ class KalmanLastLayer(_PosteriorLastLayer):
                  noise_window: float | None = None, gain_lock: str = "none",
                  extrapolation_power: float = 2.0,
                  adapt_window: float | None = None, adapt_false_alarm: float = 1e-4,
-                 adapt_baseline: float = 5.0,
+                 adapt_baseline: float = 5.0, adapt_inflate: str = "prior",
                  forward=None, output=None, compiled: bool = False, guard: GuardRails | None = GuardRails()):
         noise_std, n_out = np.asarray(noise_std, float), model.output_std.size
         if noise_std.shape != (n_out,) or not np.all(np.isfinite(noise_std) & (noise_std > 0)):
@@ -1323,6 +1345,9 @@ class KalmanLastLayer(_PosteriorLastLayer):
         self._monitor = self._make_monitor(adapt_window, adapt_false_alarm, adapt_baseline, dt_update)
         self.adapt_window = None if adapt_window is None else float(adapt_window)
         self.adapt_false_alarm, self.adapt_baseline = float(adapt_false_alarm), float(adapt_baseline)
+        if adapt_inflate not in ADAPT_INFLATIONS:
+            raise ValueError(f"adapt_inflate: expected one of {ADAPT_INFLATIONS}, got {adapt_inflate!r}")
+        self.adapt_inflate = adapt_inflate
         self._guard = _make_guard(guard)
         self.reset()
 
@@ -1427,6 +1452,12 @@ class KalmanLastLayer(_PosteriorLastLayer):
             return
         alarm, ratio = verdict
         for j in np.flatnonzero(alarm):
+            if self.adapt_inflate == "bias":
+                gamma = bias_inflation(P[j], self._P0[j], S[j], ratio[j], self._lock_tiny)
+                if gamma > 0:
+                    P[j, -1, -1] += gamma
+                    self.covariance_inflations += 1
+                continue
             beta = inflation_toward_prior(P[j], self._P0[j], phi_t, S[j], ratio[j], self._lock_tiny)
             if beta > 0:
                 P[j] *= 1.0 - beta
