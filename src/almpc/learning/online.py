@@ -1243,6 +1243,9 @@ class KalmanLastLayer(_PosteriorLastLayer):
       measurement updates and the mean reversion bring it back to its steady state with no decay
       parameter of their own. Counted: ``innovation_tests``,
       ``innovation_alarms``, ``covariance_inflations`` (alarms with ``beta > 0``); ``last_nis (10,)``.
+      Measured against it off (docs/active_learning.md, "Innovation-adaptive covariance"): faster
+      after a wind step and a payload attachment, a higher millimetre floor after the wind step;
+      by the rule stated there before the numbers, not the default.
 
     Args:
         model: the offline model; its last layer is the prior mean (not mutated).
