@@ -223,7 +223,8 @@ def test_reset_clears_the_adaptation_counters():
                                        ({"adapt_window": float("inf")}, "adapt_window"),
                                        ({"adapt_window": 0.1, "adapt_false_alarm": 1.0}, "adapt_false_alarm"),
                                        ({"adapt_baseline": -1.0}, "adapt_baseline"),
-                                       ({"adapt_inflate": "weights"}, "adapt_inflate")])
+                                       ({"adapt_inflate": "weights"}, "adapt_inflate"),
+                                       ({"adapt_outputs": "q"}, "adapt_outputs")])
 def test_bad_adaptation_arguments_name_the_field(kw, field):
     model = random_model(np.random.default_rng(39))
     with pytest.raises(ValueError, match=field):
@@ -234,10 +235,32 @@ def test_bad_adaptation_arguments_name_the_field(kw, field):
                                           ("kalman_adapt_window", float("nan")),
                                           ("kalman_adapt_false_alarm", 0.0),
                                           ("kalman_adapt_false_alarm", 1.0),
-                                          ("kalman_adapt_inflate", "all")])
+                                          ("kalman_adapt_inflate", "all"),
+                                          ("kalman_adapt_outputs", "v")])
 def test_the_controller_options_check_the_adaptation_fields(field, value):
     from almpc.control.controllers import ActiveLearningOptions
 
     with pytest.raises(ValueError, match=field):
         ActiveLearningOptions(**{field: value})
     assert ActiveLearningOptions(kalman_adapt_window=0.25).kalman_adapt_window == 0.25
+
+
+def test_the_v_w_outputs_test_leaves_the_quaternion_outputs_alone():
+    """``adapt_outputs="v_w"``: 6 outputs tested per window, and a rise on the quaternion outputs
+    alone (noise on q only, 30x after the baseline) neither alarms nor inflates; with "all" it does."""
+    counts = {}
+    for outputs in ("all", "v_w"):
+        rng = np.random.default_rng(43)
+        model = random_model(rng)
+        learner = kalman(model, lag=1, guard=None, extrapolation_power=0.0, adapt_window=0.1,
+                         adapt_outputs=outputs)
+        for k in range(400):
+            x, u = random_transition(rng)
+            x_next = model.step(x, u)
+            scale = np.r_[np.ones(3), np.full(4, 30.0 if k >= 300 else 1.0), np.ones(3)]
+            x_next[3:] += NOISE[0] * rng.standard_normal(10) * scale
+            x_next[6:10] /= np.linalg.norm(x_next[6:10])
+            learner.observe(x, u, x_next)
+        counts[outputs] = (learner.innovation_tests, learner.innovation_alarms, learner.covariance_inflations)
+    assert counts["v_w"][0] == 6 * 39 and counts["all"][0] == 10 * 39
+    assert counts["v_w"][1:] == (0, 0) and counts["all"][1] >= 4

@@ -159,12 +159,13 @@ class ActiveLearningOptions:
             over one transition (``sqrt 2`` times each block's std).
         kalman_tracking_time: [s] the Kalman bias's steady-state time constant; None: ``horizon``.
         kalman_memory, kalman_prior_std, kalman_weight_fraction, kalman_clip, kalman_noise_window,
-        kalman_extrapolation_power, kalman_adapt_window, kalman_adapt_false_alarm, kalman_adapt_inflate:
+        kalman_extrapolation_power, kalman_adapt_window, kalman_adapt_false_alarm, kalman_adapt_inflate,
+        kalman_adapt_outputs:
             Kalman options ``memory`` [s] (None: from the tracking time), ``prior_std`` [normalised],
             ``weight_fraction``, ``innovation_clip`` [std], ``noise_window`` [s],
             ``extrapolation_power``, ``adapt_window`` [s] (None: off; the innovation-adaptive
-            covariance), ``adapt_false_alarm`` and ``adapt_inflate`` (KalmanLastLayer; defaults and their
-            rules there).
+            covariance), ``adapt_false_alarm``, ``adapt_inflate`` and ``adapt_outputs`` (KalmanLastLayer;
+            defaults and their rules there).
         alpha, kappa, beta: unscented-transform parameters.
         estimate_std: UT prior std per block (p [m], v [m/s], theta [rad], w [rad/s]).
         max_ratio: clip of each uncertainty-aware weight relative to its base.
@@ -218,6 +219,7 @@ class ActiveLearningOptions:
     kalman_adapt_window: float | None = None
     kalman_adapt_false_alarm: float = 1e-4
     kalman_adapt_inflate: str = "prior"
+    kalman_adapt_outputs: str = "all"
     alpha: float = 1e-3
     kappa: float = 1.0
     beta: float = 2.0
@@ -302,6 +304,7 @@ def _check_kalman_options(opt: ActiveLearningOptions) -> None:
         ("kalman_adapt_false_alarm", _positive(opt.kalman_adapt_false_alarm)
          and opt.kalman_adapt_false_alarm < 1, "in (0, 1)"),
         ("kalman_adapt_inflate", opt.kalman_adapt_inflate in ("prior", "bias"), "'prior' or 'bias'"),
+        ("kalman_adapt_outputs", opt.kalman_adapt_outputs in ("all", "v_w"), "'all' or 'v_w'"),
     )
     for name, ok, expected in checks:
         if not ok:
@@ -433,6 +436,7 @@ class ActiveLearningMPC:
                                            adapt_window=opt.kalman_adapt_window,
                                            adapt_false_alarm=opt.kalman_adapt_false_alarm,
                                            adapt_inflate=opt.kalman_adapt_inflate,
+                                           adapt_outputs=opt.kalman_adapt_outputs,
                                            forward=forward, output=output, compiled=opt.compiled,
                                            guard=guard)
         if opt.epistemic and not callable(getattr(self.learner, "epistemic_covariance", None)):

@@ -1152,6 +1152,10 @@ def inflation_toward_prior(P, P0_diag, phi_t, S, ratio, tiny: float) -> float:
 
 
 ADAPT_INFLATIONS = ("prior", "bias")
+# outputs the innovation test watches: every one, or the velocity and body-rate outputs (whose
+# noise is a measured one-step RMSE) without the quaternion's, whose noise is a convention
+# (output_noise_std: q_w's first-order error is 0)
+ADAPT_OUTPUTS = {"all": tuple(range(10)), "v_w": (0, 1, 2, 7, 8, 9)}
 
 
 def bias_inflation(P, P0_diag, S, ratio, tiny: float) -> float:
@@ -1266,6 +1270,9 @@ class KalmanLastLayer(_PosteriorLastLayer):
         adapt_inflate: "prior" (default: every parameter toward the prior, :func:`inflation_toward_prior`)
             or "bias" (the bias's variance only, :func:`bias_inflation`: the weights, and with them
             the model's Jacobians, keep their covariance).
+        adapt_outputs: "all" (default) or "v_w": the outputs the innovation test watches
+            (:data:`ADAPT_OUTPUTS`; "v_w" leaves out the quaternion's, whose noise is a convention,
+            :func:`output_noise_std`).
         extrapolation_power: finite >= 0, exponent of the noise scale ``rho`` (rule above; 0: off).
         gain_lock: "none" (default), "collective" or "all": after each update, condition the filter
             on the model's input gain ``W dphi/du d`` at the transition being unchanged (noise-free
@@ -1282,7 +1289,7 @@ class KalmanLastLayer(_PosteriorLastLayer):
                  noise_window: float | None = None, gain_lock: str = "none",
                  extrapolation_power: float = 2.0,
                  adapt_window: float | None = None, adapt_false_alarm: float = 1e-4,
-                 adapt_baseline: float = 5.0, adapt_inflate: str = "prior",
+                 adapt_baseline: float = 5.0, adapt_inflate: str = "prior", adapt_outputs: str = "all",
                  forward=None, output=None, compiled: bool = False, guard: GuardRails | None = GuardRails()):
         noise_std, n_out = np.asarray(noise_std, float), model.output_std.size
         if noise_std.shape != (n_out,) or not np.all(np.isfinite(noise_std) & (noise_std > 0)):
@@ -1345,6 +1352,10 @@ class KalmanLastLayer(_PosteriorLastLayer):
         self._hidden = (tuple(np.ascontiguousarray(w) for w in model.weights[:-1]),
                         tuple(np.ascontiguousarray(b) for b in model.biases[:-1]))
         self._lock_tiny = 1e-12 * float(self._P0.max())
+        if adapt_outputs not in ADAPT_OUTPUTS:
+            raise ValueError(f"adapt_outputs: expected one of {tuple(ADAPT_OUTPUTS)}, got {adapt_outputs!r}")
+        self.adapt_outputs = adapt_outputs
+        self._adapt_idx = np.array(ADAPT_OUTPUTS[adapt_outputs])
         self._monitor = self._make_monitor(adapt_window, adapt_false_alarm, adapt_baseline, dt_update)
         self.adapt_window = None if adapt_window is None else float(adapt_window)
         self.adapt_false_alarm, self.adapt_baseline = float(adapt_false_alarm), float(adapt_baseline)
@@ -1365,7 +1376,7 @@ class KalmanLastLayer(_PosteriorLastLayer):
         if not 0 < false_alarm < 1:
             raise ValueError(f"adapt_false_alarm: expected in (0, 1), got {false_alarm!r}")
         window = max(self.lag, int(round(adapt_window / dt_update)))
-        return InnovationMonitor(self.model.output_std.size, window, self.lag, false_alarm,
+        return InnovationMonitor(self._adapt_idx.size, window, self.lag, false_alarm,
                                  max(window, int(round(baseline / dt_update))))
 
     def _lock_basis(self, x, u) -> np.ndarray:
@@ -1450,18 +1461,18 @@ class KalmanLastLayer(_PosteriorLastLayer):
         S = r_used + Pphi @ phi_t                               # (10,) predicted innovation variance
         nu = target - theta @ phi_t                             # before the clip
         self.last_nis = nu * nu / S
-        verdict = self._monitor.add(self.last_nis)
+        verdict = self._monitor.add(self.last_nis[self._adapt_idx])
         if verdict is None:
             return
-        alarm, ratio = verdict
-        for j in np.flatnonzero(alarm):
+        alarm, ratios = verdict
+        for j, ratio_j in zip(self._adapt_idx[alarm], ratios[alarm], strict=True):
             if self.adapt_inflate == "bias":
-                gamma = bias_inflation(P[j], self._P0[j], S[j], ratio[j], self._lock_tiny)
+                gamma = bias_inflation(P[j], self._P0[j], S[j], ratio_j, self._lock_tiny)
                 if gamma > 0:
                     P[j, -1, -1] += gamma
                     self.covariance_inflations += 1
                 continue
-            beta = inflation_toward_prior(P[j], self._P0[j], phi_t, S[j], ratio[j], self._lock_tiny)
+            beta = inflation_toward_prior(P[j], self._P0[j], phi_t, S[j], ratio_j, self._lock_tiny)
             if beta > 0:
                 P[j] *= 1.0 - beta
                 P[j][np.diag_indices_from(P[j])] += beta * self._P0[j]
