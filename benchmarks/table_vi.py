@@ -1,23 +1,21 @@
 """The paper's Table VI on the real problem: the shipped 64-32-32 network and the paper's four Table VI
-architectures, trained on simulator data, fed the recorded replays in almpc and acados (same run).
+architectures, trained on simulator data, fed a recorded replay in almpc and acados (same run).
 
-Not part of the package. One command does the three steps, each skipped when its output exists::
+Not part of the package: a command around :func:`almpc.benchmarks.table_vi.run_table_vi` (the module
+doc says what is timed). Run it with the project's Python::
 
-    .venv/bin/python benchmarks/table_vi.py --out runs/table_vi --acados-python ../acados_venv/bin/python
+    .venv/bin/python benchmarks/table_vi.py --acados-python ../acados_venv/bin/python --json OUT.json
 
-1. ``almpc collect --vehicle paper250 --seed 0`` (the 24 default collection flights, 10 min) into
-   ``OUT/data.parquet``;
-2. ``almpc train`` of each architecture of ``--architectures`` (default: the paper's [64, 64, 32],
-   [128, 64, 32], [128, 128, 64], [256, 128, 128, 64]) with the shipped model's options (50 ms step,
-   heading frame, trapezoid position update, seed 0) and a short budget (``--epochs``, default 40,
-   patience 10): the timing needs real trained weights, not a fit to the linearised model, and the
-   networks are not meant to fly as well as the shipped one;
-3. ``benchmarks/acados_side_by_side.py --models shipped,OUT/<arch>.npz,...`` on ``--reference``
-   (default: the wind lemniscate, bounds active on most QPs), JSON into ``OUT/table_vi.json`` and the
-   table on stdout: per network almpc (each ``--qp-backend``) and acados per RTI, and the whole control
-   step (Nominal and Adaptive, split into learner update, UT and MPC).
+1. training (cached under ``$ALMPC_CACHE_DIR/table_vi``): ``--recipe full`` (default) is the whole
+   default collection (24 flights of 25 s, 10 min of flight) and 40 epochs with patience 10 per
+   architecture; ``--recipe quick`` the package default (4 flights of 6 s, 30 epochs). It runs in a
+   child process under ``nice -n 10``, so that only the timing step runs at normal priority;
+2. the timing: ``run_table_vi`` on ``--flight`` (default the transposed parabola), ``--calls``
+   timed solves and control steps per network after ``--lead`` s and ``--warmup`` solves, pinned to
+   one core; with ``--acados-python`` through ``benchmarks/acados_side_by_side.py`` (almpc and
+   acados alternating chunk by chunk), else acados "skipped".
 
-Training runs under ``nice -n 10``; the timing step is pinned to one core by the side-by-side script.
+The table goes to stdout, the whole result (rows, load average, recipe) to ``--json``.
 """
 
 from __future__ import annotations
@@ -26,81 +24,86 @@ import argparse
 import json
 import subprocess
 import sys
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-PAPER_TABLE_VI = ("64-64-32", "128-64-32", "128-128-64", "256-128-128-64")
+from almpc.benchmarks import table_vi as tv
+
+RECIPES = {"full": tv.FULL_RECIPE, "quick": tv.QUICK_RECIPE}
+
+
+def _architectures(text: str) -> list[list[int]]:
+    try:
+        return [[int(w) for w in a.split("-")] for a in text.split(",") if a.strip()]
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected e.g. 64-64-32,128-64-32, got {text!r}") from err
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--architectures", type=_architectures,
+                   default=[list(a) for a in tv.PAPER_ARCHITECTURES],
+                   help="comma list of hidden sizes, e.g. 64-64-32,128-64-32 (default: the paper's four)")
+    p.add_argument("--recipe", choices=tuple(RECIPES), default="full", help="training recipe (module doc)")
+    p.add_argument("--seed", type=int, default=0, help="collection, split and training seed")
+    p.add_argument("--flight", default=tv.DEFAULT_FLIGHT, help="recorded flight vehicle/scenario/reference")
+    p.add_argument("--lead", type=float, default=0.3, help="seconds of the flight skipped before --warmup")
+    p.add_argument("--calls", type=int, default=500, help="timed solves / control steps per network")
+    p.add_argument("--warmup", type=int, default=100, help="untimed solves after --lead")
+    p.add_argument("--qp-backend", default="auto")
+    p.add_argument("--acados-python", default=None, help="Python of the acados environment")
+    p.add_argument("--core", type=int, default=None)
+    p.add_argument("--no-shipped", dest="shipped", action="store_false",
+                   help="leave out the shipped 64-32-32")
+    p.add_argument("--json", default=None, help="write the whole result to this file")
+    p.add_argument("--train-only", action="store_true", help=argparse.SUPPRESS)
+    return p.parse_args(argv)
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="runs/table_vi", help="folder for the data, the networks and the JSON")
-    p.add_argument("--architectures", default=",".join(PAPER_TABLE_VI),
-                   help="comma list of hidden sizes, e.g. 64-64-32,128-64-32")
-    p.add_argument("--epochs", type=int, default=40, help="training epochs per network (patience 10)")
-    p.add_argument("--reference", default="lemniscate", help="replays (as acados_side_by_side.py)")
-    p.add_argument("--rounds", type=int, default=2)
-    p.add_argument("--qp-backend", default="auto")
-    p.add_argument("--acados-python", default=None)
-    venv = REPO / ".venv" / "bin" / "python"
-    p.add_argument("--python", default=str(venv) if venv.exists() else sys.executable,
-                   help="Python of the project's environment")
-    args = p.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    almpc = [args.python, "-m", "almpc"]
-    data = out / "data.parquet"
-    if not data.exists():
-        _run(["nice", "-n", "10", *almpc, "collect", "--vehicle", "paper250", "--seed", "0",
-              "--out", str(data), "--no-progress"])
-    files = []
-    for arch in [a.strip() for a in args.architectures.split(",") if a.strip()]:
-        path = out / f"{arch}.npz"
-        if not path.exists():
-            _run(["nice", "-n", "10", *almpc, "train", "--data", str(data), "--vehicle", "paper250",
-                  "--kind", "discrete", "--dt", "0.05", "--hidden", arch.replace("-", ","),
-                  "--epochs", str(args.epochs), "--patience", "10", "--seed", "0",
-                  "--position-update", "trapezoid", "--frame", "heading", "--threads", "1", "--no-progress",
-                  "--out", str(path)])
-        files.append(str(path))
-    cmd = [args.python, str(REPO / "benchmarks" / "acados_side_by_side.py"), "--models",
-           ",".join(["shipped", *files]), "--reference", args.reference, "--rounds", str(args.rounds),
-           "--qp-backend", args.qp_backend, "--json", "--almpc-python", args.python]
-    cmd += ["--acados-python", args.acados_python] if args.acados_python else []
-    result = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    (out / "table_vi.json").write_text(result)
-    print(table(json.loads(result)))
+    args = parse(argv)
+    log = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    recipe = RECIPES[args.recipe]
+    if args.train_only:
+        tv.trained_models(args.architectures, recipe, args.seed, log=log)
+        return 0
+    if any(not tv.model_path(a, recipe, args.seed).exists() for a in args.architectures):
+        subprocess.run(["nice", "-n", "10", sys.executable, __file__, "--train-only", "--recipe", args.recipe,
+                        "--seed", str(args.seed), "--architectures",
+                        ",".join(tv.arch_name(a) for a in args.architectures)], check=True)
+    out = tv.run_table_vi(args.architectures, args.calls, args.warmup, args.seed, recipe=recipe,
+                          include_shipped=args.shipped, flight=args.flight, lead_s=args.lead,
+                          qp_backend=args.qp_backend, acados_python=args.acados_python, core=args.core,
+                          log=log)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+    print(table(out))
     return 0
 
 
-def _run(cmd: list[str]) -> None:
-    print("+", " ".join(cmd), file=sys.stderr)
-    subprocess.run(cmd, check=True)
-
-
-def table(summary: dict) -> str:
-    """Table VI's rows (one per network and replay): per-RTI medians and the control-step split [ms]."""
-    backends = summary["qp_backends"]
-    head = ["network / replay", *(f"almpc[{b}] RTI med/p99" for b in backends), "acados call med (C only)",
-            *(f"ratio[{b}]" for b in backends), "Nominal step", "Adaptive step med/p99",
-            "update", "UT", "MPC", "Adaptive/Nominal"]
+def table(out: dict) -> str:
+    """Markdown: per network almpc's RTI and split, acados's call, and the control-step split [ms]."""
+    head = ["architecture", "active", "IPM it.", "almpc RTI median / p99", "linearise", "QP assembly", "QP",
+            "acados call median / p99 (C only)", "almpc / acados", "Nominal step",
+            "Adaptive step median / p99", "update", "UT + weights", "MPC", "Adaptive / Nominal"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for rep in summary["replays"]:
-        a, ac, ctl = rep["almpc_by_backend"], rep["acados"], rep.get("control") or {}
-        b0 = backends[0]
-        ad, nom = ctl.get(f"adaptive[{b0}]"), ctl.get(f"nominal[{b0}]")
-        rti = (f"{a[b]['rti_ms_median']:.3f} / {a[b]['rti_ms_p99']:.2f}" for b in backends)
-        their = "skipped" if ac is None else f"{ac['rti_ms_median']:.3f} ({ac['acados_solve_ms_median']:.3f})"
-        cells = [rep["replay"], *rti, their,
-                 *("" if rep["ratio_by_backend"][b] is None else f"{rep['ratio_by_backend'][b]:.3f}"
-                   for b in backends)]
-        if ad is not None:
-            cells += [f"{nom['step_ms_median']:.3f}", f"{ad['step_ms_median']:.3f} / {ad['step_ms_p99']:.2f}",
-                      f"{ad['update_ms_median']:.3f}", f"{ad['unscented_ms_median']:.3f}",
-                      f"{ad['mpc_ms_median']:.3f}", f"{ad['ratio_over_nominal']:.2f}"]
+    for r in out["rows"]:
+        acados = (f"{r['acados_rti_ms_median']:.3f} / {r['acados_rti_ms_p99']:.2f} "
+                  f"({r['acados_acados_solve_ms_median']:.3f})" if "acados_rti_ms_median" in r else "skipped")
+        ratio = f"{r['ratio_almpc_over_acados']:.3f}" if "ratio_almpc_over_acados" in r else ""
+        cells = [r["architecture"] + (" (shipped)" if r["model"] == "shipped" else ""),
+                 f"{100 * r['active_bounds_share']:.0f}%", f"{r['qp_ipm_iterations_mean']:.2f}",
+                 f"{r['rti_ms_median']:.3f} / {r['rti_ms_p99']:.2f}", f"{r['linearize_ms_median']:.3f}",
+                 f"{r['assembly_ms_median']:.3f}", f"{r['qp_ms_median']:.3f}", acados, ratio,
+                 f"{r['nominal_step_ms_median']:.3f}",
+                 f"{r['adaptive_step_ms_median']:.3f} / {r['adaptive_step_ms_p99']:.2f}",
+                 f"{r['update_ms_median']:.3f}", f"{r['unscented_ms_median']:.3f}",
+                 f"{r['mpc_ms_median']:.3f}",
+                 f"{r['adaptive_over_nominal']:.2f}"]
         lines.append("| " + " | ".join(cells) + " |")
-    load = summary["loadavg_at_start"][0], summary["loadavg_at_end"][0]
-    return "\n".join(lines) + f"\nload average {load[0]:.2f} -> {load[1]:.2f}; ratio = almpc / acados call"
+    load = out["loadavg_at_start"][0], out["loadavg_at_end"][0]
+    return "\n".join(lines) + (f"\n{out['flight']}, {out['calls']} timed solves after {out['lead_s']:g} s + "
+                               f"{out['warmup']}; core {out['core']}, load average {load[0]:.2f} -> "
+                               f"{load[1]:.2f}; acados: {out['acados']}")
 
 
 if __name__ == "__main__":

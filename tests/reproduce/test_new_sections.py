@@ -147,6 +147,7 @@ def test_table_vi_rows_per_architecture_and_the_paper_form_by_name(tmp_path, mon
     from almpc.reproduce import table_vi
 
     monkeypatch.setattr(table_vi, "time_architecture", lambda hidden, calls, warmup, seed: _bench(hidden))
+    monkeypatch.setitem(sys.modules, "almpc.benchmarks.table_vi", None)  # a build without the paper form
     settings = {
         "seeds": 1,
         "params": {"calls": 3, "warmup": 1, "architectures": [[64, 64, 32], [256, 128, 128, 64]]},
@@ -175,6 +176,29 @@ def test_table_vi_rows_per_architecture_and_the_paper_form_by_name(tmp_path, mon
     }
     fake.run_table_vi = lambda **kw: 3.0
     assert table_vi.paper_form([[64, 64, 32]], 3, 1, 0)["available"] is False
+
+
+@pytest.mark.slow
+def test_table_vi_section_with_the_package_s_paper_form(tmp_path, monkeypatch):
+    """The section calls almpc.benchmarks.table_vi.run_table_vi by name (here with a tiny training
+    recipe): its rows are in the section's log and in the report's Table VI part, acados skipped."""
+    from almpc.benchmarks import table_vi as paper
+    from almpc.reproduce import table_vi
+    from almpc.reproduce.report import extra_markdown
+
+    monkeypatch.setenv("ALMPC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(paper, "QUICK_RECIPE", paper.TrainingRecipe(flights=2, flight_duration=1.0, epochs=1))
+    monkeypatch.setattr(table_vi, "time_architecture", lambda hidden, calls, warmup, seed: _bench(hidden))
+    settings = {"seeds": 1, "params": {"calls": 3, "warmup": 1, "architectures": [[8, 8]]}}
+    done, result = _run(tmp_path / "a", "table_vi", settings)
+    assert done["counts"] == {"cached": 0, "new": 2, "failed": 0}
+    form = result.flights[0][0]["result"]["paper_form"]
+    assert form["available"] and [r["architecture"] for r in form["rows"]] == ["64-32-32", "8-8"]
+    assert form["rows"][0]["u0_max_abs_diff"] <= 1e-12 and form["rows"][0]["solves"] == 3
+    text = extra_markdown("table_vi", result)
+    assert "not available" not in text and "Paper-form Table VI benchmark" in text
+    rows = [line for line in text.splitlines() if line.startswith(("| 64-32-32 |", "| 8-8 |"))]
+    assert len(rows) == 2 and all("skipped (no acados Python" in line for line in rows)
 
 
 def test_time_architecture_is_bench_control_s_measurement():

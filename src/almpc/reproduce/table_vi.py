@@ -11,10 +11,14 @@ Xavier NX, so the comparable claims are the trends over architectures and the ~1
 rate, not the absolute numbers; our numbers are from whatever machine runs the task (shared with
 the report's other tasks when they run at the same time: the medians, not the tails, are shown).
 
-A paper-form Table VI benchmark elsewhere in the package is called by name,
-:data:`PAPER_FORM` (``run_table_vi(architectures=[[64, 64, 32], ...], calls=N, warmup=N, seed=S)``
--> a list of flat JSON rows, or ``{"rows": [...]}``); when it is not in this build the section says
-"not available" and shows the control-step timing alone.
+The paper-form Table VI benchmark is called by name, :data:`PAPER_FORM`
+(``run_table_vi(architectures=[[64, 64, 32], ...], calls=N, warmup=N, seed=S)`` -> a list of flat
+JSON rows, or ``{"rows": [...]}``): :func:`almpc.benchmarks.table_vi.run_table_vi`, networks of the
+architectures trained on a short seeded simulator collection (its quick recipe, cached), the shipped
+64-32-32 beside them, fed a recorded transposed-parabola replay (bounds active): RTI median/p99 and
+its split, IPM iterations, share of active-bound QPs, the control-step split; acados "skipped" (the
+report has no acados Python). When a build has no such function the section says "not available"
+and shows the control-step timing alone.
 """
 
 from __future__ import annotations
@@ -126,7 +130,9 @@ def run_table_vi(cfg, engine, log: list) -> list[dict]:
 def command(cfg) -> str:
     p = cfg.params
     archs = ",".join(arch_name(a) for a in p.get("architectures", ARCHITECTURES))
+    calls, warmup = p.get("calls", 300), p.get("warmup", 30)
     return (
-        f"almpc bench control --architectures {archs} --calls {p.get('calls', 300)} "
-        f"--warmup {p.get('warmup', 30)} --seed {cfg.seed}"
+        f"almpc bench control --architectures {archs} --calls {calls} --warmup {warmup} --seed {cfg.seed}; "
+        f"python benchmarks/table_vi.py --recipe quick --architectures {archs} --calls {calls} "
+        f"--warmup {warmup} --seed {cfg.seed} (the paper form)"
     )
