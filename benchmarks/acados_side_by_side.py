@@ -192,16 +192,26 @@ def _send(obj) -> None:
 
 
 # -------------------------------------------------------------- acados (acados environment) --
-def casadi_network(prob, ca):
+def casadi_network(prob, ca, form: str = "sx"):
     """The DiscreteTimeMLP step (almpc/models/mlp.py, symbolic.py) in CasADi SX; last layer = parameters.
 
     Returns ``x, u, p, x_next`` of one shooting interval (``steps_per_interval`` model steps, input
     held), the one-step function ``F(x, u, p)`` and the model's own last layer as a parameter vector.
+    One step per interval (paper250, 50 ms) is written out in SX; several (the Crazyflie model, 10 ms
+    steps in 50 ms intervals) are calls of ``F`` in MX, so that the generated code and its Jacobian
+    hold the network once instead of five times inlined (15 MB of C for the Jacobian, which gcc did
+    not compile in 10 minutes on the shared machine).
+
+    ``form="mx"`` (``--acados-network mx``) writes the whole step in MX: the layers are dense
+    matrix-vector products in the generated code instead of SX's scalar expressions, so the code
+    does not grow with the network's flops (the SX code of 128-128-64 is 20 MB of C and 8 min of
+    gcc; 256-128-128-64's did not build within a run's 15 minutes). Its runtime differs: timed as such.
     """
-    x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    sym = ca.MX if form == "mx" else ca.SX
+    x, u = sym.sym("x", 13), sym.sym("u", 4)
     n_layers = int(prob["n_layers"])
     H = prob[f"W{n_layers - 1}"].shape[1]
-    p = ca.SX.sym("p", 10 * H + 10)
+    p = sym.sym("p", 10 * H + 10)
     W_last = ca.reshape(p[:10 * H], H, 10).T  # row-major (10, H) flattened
     b_last = p[10 * H:]
     dt = float(prob["dt"])
@@ -212,7 +222,10 @@ def casadi_network(prob, ca):
         h = (ca.vertcat(v, q, w, u) - prob["input_mean"]) / prob["input_std"]
         for i in range(n_layers - 1):
             a = ca.mtimes(ca.DM(prob[f"W{i}"]), h) + prob[f"b{i}"]
-            h = ca.if_else(a > 0, a, ca.exp(ca.fmin(a, 0)) - 1)  # ELU
+            if form == "mx":  # ELU, elementwise on an MX vector (equal to the branch form below)
+                h = ca.fmax(a, 0) + (ca.exp(ca.fmin(a, 0)) - 1)
+            else:
+                h = ca.if_else(a > 0, a, ca.exp(ca.fmin(a, 0)) - 1)  # ELU
         o = (ca.mtimes(W_last, h) + b_last) * prob["output_std"] + prob["output_mean"]
         if bool(prob["residual"]):
             o = o + ca.vertcat(v, q, w)
@@ -235,8 +248,11 @@ def casadi_network(prob, ca):
         return rotate(network_frame_step(rotate(x, c, -s)), c, s)
 
     F = ca.Function("F", [x, u, p], [model_step(x)])
+    steps = int(prob["steps_per_interval"])
+    if steps > 1:
+        x, u, p = ca.MX.sym("x", 13), ca.MX.sym("u", 4), ca.MX.sym("p", 10 * H + 10)
     x_next = x
-    for _ in range(int(prob["steps_per_interval"])):
+    for _ in range(steps):
         x_next = F(x_next, u, p)
     p_value = np.concatenate([prob[f"W{n_layers - 1}"].reshape(-1), prob[f"b{n_layers - 1}"]])
     return x, u, p, x_next, F, p_value
@@ -246,7 +262,7 @@ def build_acados(prob, build_dir: Path, args):
     import casadi as ca
     from acados.acados_template import AcadosModel, AcadosOcp, AcadosOcpSolver
 
-    x, u, p, x_next, F, p_value = casadi_network(prob, ca)
+    x, u, p, x_next, F, p_value = casadi_network(prob, ca, args.acados_network)
     err = np.max(np.abs(np.array([np.asarray(F(xc, uc, p_value)).ravel()
                                   for xc, uc in zip(prob["x_check"], prob["u_check"], strict=True)])
                         - prob["x_next_check"]))
@@ -317,6 +333,10 @@ def build_dir_for(prob, args) -> Path:
     import hashlib
 
     h = hashlib.sha256(f"{args.acados_qp_warm_start}{args.acados_qp_solver}".encode())
+    if args.acados_network != "sx":
+        h.update(f"network form {args.acados_network}".encode())
+    if int(prob["steps_per_interval"]) > 1:
+        h.update(b"interval as MX calls of the step")  # casadi_network's form (one step: SX, as before)
     for key in sorted(k for k in prob if not k.endswith("_ref") and not k.startswith("r_")):
         h.update(key.encode() + np.ascontiguousarray(prob[key]).tobytes())  # the code, not the data
     path = Path(args.build_root) / h.hexdigest()[:16]
@@ -810,6 +830,9 @@ def parse(argv=None):
                         "MPC round)")
     p.add_argument("--acados-qp-solver", default="FULL_CONDENSING_HPIPM",
                    choices=("FULL_CONDENSING_HPIPM", "PARTIAL_CONDENSING_HPIPM"))
+    p.add_argument("--acados-network", default="sx", choices=("sx", "mx"),
+                   help="the network in CasADi SX (scalar code; default) or MX (dense matrix products: "
+                        "small code for large networks)")
     p.add_argument("--acados-qp-warm-start", type=int, default=0, choices=(0, 1, 2),
                    help="acados qp_solver_warm_start (its default 0)")
     p.add_argument("--acados-python", default=None,

@@ -15,7 +15,8 @@ doc says what is timed). Run it with the project's Python::
    one core; with ``--acados-python`` through ``benchmarks/acados_side_by_side.py`` (almpc and
    acados alternating chunk by chunk), else acados "skipped".
 
-The table goes to stdout, the whole result (rows, load average, recipe) to ``--json``.
+``--models DIR`` takes ``DIR/<architecture>.npz`` where present instead of training. The table goes to
+stdout, the whole result (rows, load average, recipe) to ``--json``.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import argparse
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 from almpc.benchmarks import table_vi as tv
 
@@ -53,6 +55,9 @@ def parse(argv=None):
     p.add_argument("--core", type=int, default=None)
     p.add_argument("--no-shipped", dest="shipped", action="store_false",
                    help="leave out the shipped 64-32-32")
+    p.add_argument("--models", default=None, metavar="DIR",
+                   help="use DIR/<architecture>.npz where present instead of training (e.g. networks "
+                        "whose acados solvers are built already)")
     p.add_argument("--json", default=None, help="write the whole result to this file")
     p.add_argument("--train-only", action="store_true", help=argparse.SUPPRESS)
     return p.parse_args(argv)
@@ -65,11 +70,16 @@ def main(argv=None) -> int:
     if args.train_only:
         tv.trained_models(args.architectures, recipe, args.seed, log=log)
         return 0
-    if any(not tv.model_path(a, recipe, args.seed).exists() for a in args.architectures):
+    given = {tv.arch_name(a): Path(args.models) / f"{tv.arch_name(a)}.npz" for a in args.architectures
+             if args.models}
+    given = {name: path for name, path in given.items() if path.is_file()}
+    missing = [a for a in args.architectures if tv.arch_name(a) not in given
+               and not tv.model_path(a, recipe, args.seed).exists()]
+    if missing:
         subprocess.run(["nice", "-n", "10", sys.executable, __file__, "--train-only", "--recipe", args.recipe,
                         "--seed", str(args.seed), "--architectures",
-                        ",".join(tv.arch_name(a) for a in args.architectures)], check=True)
-    out = tv.run_table_vi(args.architectures, args.calls, args.warmup, args.seed, recipe=recipe,
+                        ",".join(tv.arch_name(a) for a in missing)], check=True)
+    out = tv.run_table_vi(args.architectures, args.calls, args.warmup, args.seed, recipe=recipe, models=given,
                           include_shipped=args.shipped, flight=args.flight, lead_s=args.lead,
                           qp_backend=args.qp_backend, acados_python=args.acados_python, core=args.core,
                           log=log)

@@ -163,3 +163,14 @@ def test_another_network_replays_the_same_sequence_with_its_own_last_layer(repla
     assert ctrl.model is other
     steps = rp.control_steps(ctrl, moved, 0, 10)
     assert np.all(np.isfinite(steps["total"]))
+
+
+def test_the_crazyflie_replay_reproduces_its_u0(cache):
+    """The shipped Crazyflie model (thrust inputs, 10 ms step: five model steps per 50 ms interval)
+    on its gusty hover: recorded, and replayed into a fresh solver to the recorded u0."""
+    spec = rp.dataclasses.replace(rp.CRAZYFLIE_FLIGHT, duration=0.5)
+    cf = rp.load_or_record(spec, cache=cache)
+    solver = rp.make_solver(cf)
+    assert len(cf) == 50 and solver.steps_per_interval == 5 and cf.arrays["W"].shape == (50, 10, 32)
+    row = rp.replay_into(solver, cf, warmup=5)
+    assert row["u0_max_abs_diff"] <= 1e-12 and row["statuses"] == {"success": 50}

@@ -50,14 +50,17 @@ class FlightSpec:
 
 # The default replays: the payload on the circle (bounds active on some QPs) and two aggressive
 # references whose body rates exceed w_max (bounds active on most), the lemniscate with wind. Adaptive
-# with the payload crashes on the lemniscate at 9 s and on the transposed parabola, and the shipped
-# Crazyflie model (PWM inputs) does not hover in the simulator (static: 3.7 s), so neither is a default;
-# ``FlightSpec("crazyflie", ...)`` records whatever flies.
+# with the payload crashes on the lemniscate at 9 s and on the transposed parabola. The shipped
+# Crazyflie model (thrust inputs, 10 ms step) is not a default either: Adaptive crashes (ground contact)
+# on hover in default, heavy, payload, wind and mixed_props and on the circle; it completes 10 s of
+# hover in wind_gust (0.64 m RMSE, bounds active on 97 % of the QPs: CRAZYFLIE_FLIGHT) and of the line
+# in default (0.56 m, 98 %) (seed 0).
 DEFAULT_FLIGHTS = (
     FlightSpec("paper250", "payload", "circle"),
     FlightSpec("paper250", "wind", "lemniscate"),
     FlightSpec("paper250", "default", "transposed_parabola"),
 )
+CRAZYFLIE_FLIGHT = FlightSpec("crazyflie", "wind_gust", "hover")
 
 
 def parse_flights(text: str | None, *, duration: float = 10.0) -> tuple[FlightSpec, ...]:
