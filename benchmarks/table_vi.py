@@ -52,6 +52,8 @@ def parse(argv=None):
     p.add_argument("--warmup", type=int, default=100, help="untimed solves after --lead")
     p.add_argument("--qp-backend", default="auto")
     p.add_argument("--acados-python", default=None, help="Python of the acados environment")
+    p.add_argument("--acados-network", choices=("sx", "mx"), default="sx",
+                   help="acados_side_by_side.py --acados-network (the network's CasADi form)")
     p.add_argument("--core", type=int, default=None)
     p.add_argument("--no-shipped", dest="shipped", action="store_false",
                    help="leave out the shipped 64-32-32")
@@ -82,6 +84,7 @@ def main(argv=None) -> int:
     out = tv.run_table_vi(args.architectures, args.calls, args.warmup, args.seed, recipe=recipe, models=given,
                           include_shipped=args.shipped, flight=args.flight, lead_s=args.lead,
                           qp_backend=args.qp_backend, acados_python=args.acados_python, core=args.core,
+                          acados_args=["--acados-network", args.acados_network], acados_timeout_s=840,
                           log=log)
     if args.json:
         with open(args.json, "w") as f:

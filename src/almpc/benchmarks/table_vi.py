@@ -279,7 +279,8 @@ def run_table_vi(architectures=PAPER_ARCHITECTURES, calls: int = 300, warmup: in
                  qp_backend: str = "auto", acados_python: str | None = None,
                  side_by_side: str | os.PathLike | None = None, core: int | None = None,
                  cache: Path | None = None, replay_cache: Path | None = None,
-                 acados_timeout_s: float | None = None, log: Callable[[str], None] | None = None) -> dict:
+                 acados_timeout_s: float | None = None, acados_args: Sequence[str] = (),
+                 log: Callable[[str], None] | None = None) -> dict:
     """Table VI in the paper's form (module doc) -> ``{"rows": [one flat row per network], ...}``.
 
     Args:
@@ -293,7 +294,9 @@ def run_table_vi(architectures=PAPER_ARCHITECTURES, calls: int = 300, warmup: in
             its duration is ``lead_s + (warmup + calls) x 10 ms``; ``lead_s`` [s] is skipped before the
             warm-up (the transposed parabola's bounds go active after ~0.15 s).
         qp_backend: almpc's QP back end. acados_python: see the module doc; ``side_by_side`` the
-            script's path (default: the source checkout's ``benchmarks/acados_side_by_side.py``).
+            script's path (default: the source checkout's ``benchmarks/acados_side_by_side.py``),
+            ``acados_args`` more of its options (e.g. ``["--acados-network", "mx"]``),
+            ``acados_timeout_s`` its time limit.
         core: the core to pin to (default the last allowed). cache / replay_cache: model files /
             recorded replays (defaults under ``$ALMPC_CACHE_DIR``). log: ``callable(str)`` for progress.
 
@@ -333,7 +336,8 @@ def run_table_vi(architectures=PAPER_ARCHITECTURES, calls: int = 300, warmup: in
              *(str(models.get(arch_name(h), trained.get(arch_name(h)))) for h in archs)]
     names = [*(["64-32-32"] if include_shipped else []), *(arch_name(h) for h in archs)]
     acados_note, script = _acados_route(acados_python, side_by_side)
-    common = {"flight": spec.label, "lead_s": lead_s, "warmup": int(warmup), "calls": int(calls),
+    common = {"acados_args": list(acados_args), "flight": spec.label, "lead_s": lead_s,
+              "warmup": int(warmup), "calls": int(calls),
               "seed": seed, "recipe": dataclasses.asdict(recipe), "qp_backend": qp_backend,
               "loadavg_at_start": list(load)}
     if script is None:
@@ -341,7 +345,8 @@ def run_table_vi(architectures=PAPER_ARCHITECTURES, calls: int = 300, warmup: in
                                            replay_cache, acados_note, log)
     else:
         rows, core_used, acados_note = _time_side_by_side(files, names, spec, stats_from, qp_backend, core,
-                                                          acados_python, script, acados_timeout_s, log)
+                                                          acados_python, script, acados_timeout_s,
+                                                          list(acados_args), log)
     return {"rows": rows, "acados": acados_note, "core": core_used, **common,
             "loadavg_at_end": list(os.getloadavg())}
 
@@ -379,12 +384,13 @@ def _time_in_process(files, names, spec, stats_from, calls, qp_backend, core, re
     return rows, chosen
 
 
-def _time_side_by_side(files, names, spec, stats_from, qp_backend, core, acados_python, script, timeout, log):
+def _time_side_by_side(files, names, spec, stats_from, qp_backend, core, acados_python, script, timeout,
+                       extra, log):
     """benchmarks/acados_side_by_side.py on the same replay and networks -> (rows, core, note)."""
     cmd = [str(acados_python), str(script), "--almpc-python", sys.executable, "--models", ",".join(files),
            "--reference", f"{spec.vehicle}/{spec.scenario}/{spec.reference}", "--duration",
            f"{spec.duration:.6g}", "--warmup", str(stats_from), "--rounds", "1", "--qp-backend", qp_backend,
-           "--json", *(["--core", str(core)] if core is not None else [])]
+           "--json", *(["--core", str(core)] if core is not None else []), *extra]
     _say(log, "+ " + " ".join(cmd))
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     if done.returncode != 0:
