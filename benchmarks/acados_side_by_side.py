@@ -174,6 +174,9 @@ def _write_problem(path: Path, model, cfg, steps_per_interval: int, **extra) -> 
     x_check = rng.normal(size=(16, 13)) * np.array([1] * 3 + [2] * 3 + [1] * 4 + [1] * 3)
     x_check[:, 6:10] /= np.linalg.norm(x_check[:, 6:10], axis=1, keepdims=True)
     u_check = rng.uniform(cfg.thrust_min, cfg.thrust_max, size=(16, 4))
+    x_interval = x_check
+    for _ in range(steps_per_interval):  # one shooting interval: the model's steps, input held
+        x_interval = model.step(x_interval, u_check)
     np.savez(path, dt=model.dt, input_mean=model.input_mean, input_std=model.input_std,
              output_mean=model.output_mean, output_std=model.output_std, residual=model.residual,
              heading=model.frame == "heading", trapezoid=model.position_update == "trapezoid",
@@ -183,7 +186,8 @@ def _write_problem(path: Path, model, cfg, steps_per_interval: int, **extra) -> 
              N=cfg.N, horizon=cfg.horizon, state_weights=cfg.stage_state_weights, u_weights=cfg.u_weights,
              lm=cfg.levenberg_marquardt, v_max=cfg.v_max, w_max=cfg.w_max,
              thrust_min=cfg.thrust_min, thrust_max=cfg.thrust_max,
-             x_check=x_check, u_check=u_check, x_next_check=model.step(x_check, u_check), **extra)
+             x_check=x_check, u_check=u_check, x_next_check=model.step(x_check, u_check),
+             x_interval_check=x_interval, **extra)
 
 
 def _send(obj) -> None:
@@ -268,6 +272,12 @@ def build_acados(prob, build_dir: Path, args):
                         - prob["x_next_check"]))
     if err > 1e-10:
         raise RuntimeError(f"the CasADi network differs from almpc's DiscreteTimeMLP by {err}")
+    interval = ca.Function("interval", [x, u, p], [x_next])
+    err = np.max(np.abs(np.array([np.asarray(interval(xc, uc, p_value)).ravel()
+                                  for xc, uc in zip(prob["x_check"], prob["u_check"], strict=True)])
+                        - prob["x_interval_check"]))
+    if err > 1e-9:
+        raise RuntimeError(f"the CasADi shooting interval differs from almpc's model steps by {err}")
     model = AcadosModel()
     model.name = "almpc_" + build_dir.name[:10]
     model.x, model.u, model.p, model.disc_dyn_expr = x, u, p, x_next
@@ -337,7 +347,9 @@ def build_dir_for(prob, args) -> Path:
         h.update(f"network form {args.acados_network}".encode())
     if int(prob["steps_per_interval"]) > 1:
         h.update(b"interval as MX calls of the step")  # casadi_network's form (one step: SX, as before)
-    for key in sorted(k for k in prob if not k.endswith("_ref") and not k.startswith("r_")):
+    checks = ("x_interval_check",)  # a check value, not the code (added later: keeps the builds' keys)
+    for key in sorted(k for k in prob
+                      if not k.endswith("_ref") and not k.startswith("r_") and k not in checks):
         h.update(key.encode() + np.ascontiguousarray(prob[key]).tobytes())  # the code, not the data
     path = Path(args.build_root) / h.hexdigest()[:16]
     path.mkdir(parents=True, exist_ok=True)
