@@ -193,6 +193,9 @@ def _write_problem(path: Path, model, cfg, steps_per_interval: int, **extra) -> 
     x_check = rng.normal(size=(16, 13)) * np.array([1] * 3 + [2] * 3 + [1] * 4 + [1] * 3)
     x_check[:, 6:10] /= np.linalg.norm(x_check[:, 6:10], axis=1, keepdims=True)
     u_check = rng.uniform(cfg.thrust_min, cfg.thrust_max, size=(16, 4))
+    x_interval = x_check
+    for _ in range(steps_per_interval):  # one shooting interval: the model's steps, input held
+        x_interval = model.step(x_interval, u_check)
     np.savez(path, dt=model.dt, input_mean=model.input_mean, input_std=model.input_std,
              output_mean=model.output_mean, output_std=model.output_std, residual=model.residual,
              heading=model.frame == "heading", trapezoid=model.position_update == "trapezoid",
@@ -202,7 +205,8 @@ def _write_problem(path: Path, model, cfg, steps_per_interval: int, **extra) -> 
              N=cfg.N, horizon=cfg.horizon, state_weights=cfg.stage_state_weights, u_weights=cfg.u_weights,
              lm=cfg.levenberg_marquardt, v_max=cfg.v_max, w_max=cfg.w_max,
              thrust_min=cfg.thrust_min, thrust_max=cfg.thrust_max,
-             x_check=x_check, u_check=u_check, x_next_check=model.step(x_check, u_check), **extra)
+             x_check=x_check, u_check=u_check, x_next_check=model.step(x_check, u_check),
+             x_interval_check=x_interval, **extra)
 
 
 def _send(obj) -> None:
@@ -211,16 +215,26 @@ def _send(obj) -> None:
 
 
 # -------------------------------------------------------------- acados (acados environment) --
-def casadi_network(prob, ca):
+def casadi_network(prob, ca, form: str = "sx"):
     """The DiscreteTimeMLP step (almpc/models/mlp.py, symbolic.py) in CasADi SX; last layer = parameters.
 
     Returns ``x, u, p, x_next`` of one shooting interval (``steps_per_interval`` model steps, input
     held), the one-step function ``F(x, u, p)`` and the model's own last layer as a parameter vector.
+    One step per interval (paper250, 50 ms) is written out in SX; several (the Crazyflie model, 10 ms
+    steps in 50 ms intervals) are calls of ``F`` in MX, so that the generated code and its Jacobian
+    hold the network once instead of five times inlined (15 MB of C for the Jacobian, which gcc did
+    not compile in 10 minutes on the shared machine).
+
+    ``form="mx"`` (``--acados-network mx``) writes the whole step in MX: the layers are dense
+    matrix-vector products in the generated code instead of SX's scalar expressions, so the code
+    does not grow with the network's flops (the SX code of 128-128-64 is 20 MB of C and 8 min of
+    gcc; 256-128-128-64's did not build within a run's 15 minutes). Its runtime differs: timed as such.
     """
-    x, u = ca.SX.sym("x", 13), ca.SX.sym("u", 4)
+    sym = ca.MX if form == "mx" else ca.SX
+    x, u = sym.sym("x", 13), sym.sym("u", 4)
     n_layers = int(prob["n_layers"])
     H = prob[f"W{n_layers - 1}"].shape[1]
-    p = ca.SX.sym("p", 10 * H + 10)
+    p = sym.sym("p", 10 * H + 10)
     W_last = ca.reshape(p[:10 * H], H, 10).T  # row-major (10, H) flattened
     b_last = p[10 * H:]
     dt = float(prob["dt"])
@@ -231,7 +245,10 @@ def casadi_network(prob, ca):
         h = (ca.vertcat(v, q, w, u) - prob["input_mean"]) / prob["input_std"]
         for i in range(n_layers - 1):
             a = ca.mtimes(ca.DM(prob[f"W{i}"]), h) + prob[f"b{i}"]
-            h = ca.if_else(a > 0, a, ca.exp(ca.fmin(a, 0)) - 1)  # ELU
+            if form == "mx":  # ELU, elementwise on an MX vector (equal to the branch form below)
+                h = ca.fmax(a, 0) + (ca.exp(ca.fmin(a, 0)) - 1)
+            else:
+                h = ca.if_else(a > 0, a, ca.exp(ca.fmin(a, 0)) - 1)  # ELU
         o = (ca.mtimes(W_last, h) + b_last) * prob["output_std"] + prob["output_mean"]
         if bool(prob["residual"]):
             o = o + ca.vertcat(v, q, w)
@@ -254,8 +271,11 @@ def casadi_network(prob, ca):
         return rotate(network_frame_step(rotate(x, c, -s)), c, s)
 
     F = ca.Function("F", [x, u, p], [model_step(x)])
+    steps = int(prob["steps_per_interval"])
+    if steps > 1:
+        x, u, p = ca.MX.sym("x", 13), ca.MX.sym("u", 4), ca.MX.sym("p", 10 * H + 10)
     x_next = x
-    for _ in range(int(prob["steps_per_interval"])):
+    for _ in range(steps):
         x_next = F(x_next, u, p)
     p_value = np.concatenate([prob[f"W{n_layers - 1}"].reshape(-1), prob[f"b{n_layers - 1}"]])
     return x, u, p, x_next, F, p_value
@@ -265,12 +285,18 @@ def build_acados(prob, build_dir: Path, args):
     import casadi as ca
     from acados.acados_template import AcadosModel, AcadosOcp, AcadosOcpSolver
 
-    x, u, p, x_next, F, p_value = casadi_network(prob, ca)
+    x, u, p, x_next, F, p_value = casadi_network(prob, ca, args.acados_network)
     err = np.max(np.abs(np.array([np.asarray(F(xc, uc, p_value)).ravel()
                                   for xc, uc in zip(prob["x_check"], prob["u_check"], strict=True)])
                         - prob["x_next_check"]))
     if err > 1e-10:
         raise RuntimeError(f"the CasADi network differs from almpc's DiscreteTimeMLP by {err}")
+    interval = ca.Function("interval", [x, u, p], [x_next])
+    err = np.max(np.abs(np.array([np.asarray(interval(xc, uc, p_value)).ravel()
+                                  for xc, uc in zip(prob["x_check"], prob["u_check"], strict=True)])
+                        - prob["x_interval_check"]))
+    if err > 1e-9:
+        raise RuntimeError(f"the CasADi shooting interval differs from almpc's model steps by {err}")
     model = AcadosModel()
     model.name = "almpc_" + build_dir.name[:10]
     model.x, model.u, model.p, model.disc_dyn_expr = x, u, p, x_next
@@ -336,7 +362,13 @@ def build_dir_for(prob, args) -> Path:
     import hashlib
 
     h = hashlib.sha256(f"{args.acados_qp_warm_start}{args.acados_qp_solver}".encode())
-    for key in sorted(k for k in prob if not k.endswith("_ref") and not k.startswith("r_")):
+    if args.acados_network != "sx":
+        h.update(f"network form {args.acados_network}".encode())
+    if int(prob["steps_per_interval"]) > 1:
+        h.update(b"interval as MX calls of the step")  # casadi_network's form (one step: SX, as before)
+    checks = ("x_interval_check",)  # a check value, not the code (added later: keeps the builds' keys)
+    for key in sorted(k for k in prob
+                      if not k.endswith("_ref") and not k.startswith("r_") and k not in checks):
         h.update(key.encode() + np.ascontiguousarray(prob[key]).tobytes())  # the code, not the data
     path = Path(args.build_root) / h.hexdigest()[:16]
     path.mkdir(parents=True, exist_ok=True)
@@ -811,6 +843,9 @@ def parse(argv=None):
                         "MPC round)")
     p.add_argument("--acados-qp-solver", default="FULL_CONDENSING_HPIPM",
                    choices=("FULL_CONDENSING_HPIPM", "PARTIAL_CONDENSING_HPIPM"))
+    p.add_argument("--acados-network", default="sx", choices=("sx", "mx"),
+                   help="the network in CasADi SX (scalar code; default) or MX (dense matrix products: "
+                        "small code for large networks)")
     p.add_argument("--acados-qp-warm-start", type=int, default=0, choices=(0, 1, 2),
                    help="acados qp_solver_warm_start (its default 0)")
     p.add_argument("--acados-python", default=None,
