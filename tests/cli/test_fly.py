@@ -120,6 +120,20 @@ def test_outputs_are_checked_before_any_work(tmp_path, capsys, monkeypatch):
     assert "exists; pass --force" in capsys.readouterr().err
 
 
+def test_a_label_with_a_dot_keeps_its_whole_file_name(tmp_path, capsys):
+    """A fault parameter puts a dot into the label; the files used to lose everything after it
+    (``..._t-0.npz``: the reference and seed gone, so other flights overwrote them unchecked)."""
+    argv = ["fly", "--controller", "geometric", "--reference", "hover", "--duration", "0.2",
+            "--scenario", "default+nan_estimate:t=0.1", "--json", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    capsys.readouterr()
+    label = "geometric_default-nan_estimate-t-0.1_hover_s0"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"{label}.{f}" for f in ("npz", "parquet", "png")]
+    assert read_npz(tmp_path / f"{label}.npz").counters["faults_injected"] == 1
+    assert main(argv) == EXIT_USAGE  # the check before the work looks at the files written
+    assert f"already holds {label}.npz" in capsys.readouterr().err
+
+
 def test_sim_and_fly_are_the_same_flight(tmp_path):
     """One set of defaults: the same arguments give bit-identical records through both commands."""
     args = ["--controller", "static_ol", "--scenario", "payload", "--reference", "circle", "--duration", "1"]

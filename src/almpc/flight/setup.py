@@ -467,18 +467,19 @@ def fly(
 
 def write_record(record: FlightRecord, out: str | Path, formats=OUTPUT_FORMATS) -> list[Path]:
     """Write ``record`` as ``out.<format>`` for each of ``formats`` (plot last: a failing plot
-    cannot cost the data)."""
+    cannot cost the data). The format is appended, never swapped for a suffix: a label with a dot
+    (``..._rotor_loss-t-4-factor-0.6_hover_s0``) keeps its whole name."""
     from almpc.flight import plots
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     written = []
     if "npz" in formats:
-        written.append(record.to_npz(out.with_suffix(".npz")))
+        written.append(record.to_npz(out.with_name(f"{out.name}.npz")))
     if "parquet" in formats:
-        written.append(record.to_parquet(out.with_suffix(".parquet")))
+        written.append(record.to_parquet(out.with_name(f"{out.name}.parquet")))
     if "png" in formats:
-        written.append(plots.plot_flight(record, out.with_suffix(".png")))
+        written.append(plots.plot_flight(record, out.with_name(f"{out.name}.png")))
     return written
 
 
