@@ -76,6 +76,20 @@ def test_ctrl_c_exits_130_and_keeps_a_log_marked_interrupted(tmp_path, capsys, m
     assert record.interrupted and len(record.t) == 40
 
 
+@pytest.mark.parametrize("command", [[], ["fly"], ["sim"], ["demo"], ["experiment"], ["train"], ["collect"]])
+def test_help_documents_the_exit_codes(command, capsys):
+    from almpc.cli import EXIT_OK
+
+    assert (EXIT_OK, EXIT_USAGE, EXIT_CRASHED, EXIT_INTERRUPTED) == (0, 2, 3, 130)  # the documented codes
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command, "--help"])
+    assert exit_info.value.code == EXIT_OK
+    text = " ".join(capsys.readouterr().out.split())  # argparse rewraps the epilog
+    for code, meaning in ((EXIT_OK, "completed"), (EXIT_USAGE, "bad input"),
+                          (EXIT_CRASHED, "a flight crashed"), (EXIT_INTERRUPTED, "interrupted")):
+        assert f"{code} {meaning}" in text, (code, meaning)
+
+
 @pytest.mark.parametrize(("argv", "flag"), [
     (["--options", '{"foo": 1}'], "--options: unknown key(s) ['foo']; valid keys"),
     (["--options", '{"lr": "fast"}'], "--options: lr expected float"),
@@ -143,6 +157,34 @@ def test_sim_and_fly_are_the_same_flight(tmp_path):
     b = read_npz(tmp_path / "fly" / "static_ol_payload_circle_s0.npz")
     for name in ("x_true", "x_est", "u_applied", "forward_error"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+@pytest.mark.parametrize(("command", "scenario"),
+                         [("sim", "ideal"), ("sim", "payload"), ("fly", "ideal"), ("demo", "payload")])
+def test_the_ut_prior_and_input_delay_come_from_the_scenario_flown(command, scenario, tmp_path, monkeypatch):
+    """``almpc sim`` used to take the learned controllers' UT prior (estimate noise) and input-delay
+    alignment from the ``default`` scenario whatever ``--scenario`` said; every command now takes
+    them from the scenario it flies (``ideal``: no noise (floored at 1e-6), no delay)."""
+    from almpc.control.controllers import estimate_std_of
+    from almpc.flight import setup as flight_setup
+    from almpc.sim import get_scenario
+
+    seen, real_build = [], flight_setup.build
+
+    def build_and_stop(setup, *args, **kw):
+        seen.append((setup.scenario, real_build(setup, *args, **kw).controller.options))
+        raise KeyboardInterrupt  # the options are what is checked: stop before flying
+
+    monkeypatch.setattr(flight_setup, "build", build_and_stop)
+    if command == "demo":  # the demo flies the payload scenario (no --scenario)
+        argv = ["demo", "--controller", "static_ua"]
+    else:
+        argv = [command, "--controller", "static_ua", "--scenario", scenario, "--reference", "hover"]
+    assert main([*argv, "--out", str(tmp_path)]) == EXIT_INTERRUPTED
+    flown = get_scenario(scenario)
+    assert seen[0][0] == scenario
+    assert seen[0][1].estimate_std == estimate_std_of(flown)
+    assert seen[0][1].input_delay_steps == flown.estimate_delay_steps + flown.command_delay_steps
 
 
 def test_an_interrupted_experiment_keeps_its_flights_and_resumes(tmp_path, capsys, monkeypatch):
