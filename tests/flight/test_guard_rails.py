@@ -49,13 +49,14 @@ def _fly(controller, corrupt, guard=True, duration=2.0):
     return fly(setup, flight=flight)
 
 
+@pytest.mark.parametrize("controller", ["adaptive", "static_ol"])
 @pytest.mark.parametrize("fault", [_nan_velocity, _zero_quaternion], ids=["nan_velocity", "zero_quaternion"])
-def test_one_bad_estimate_is_rejected_counted_and_the_learner_stays_finite(fault):
+def test_one_bad_estimate_is_rejected_counted_and_the_learner_stays_finite(fault, controller):
     """Before: one NaN velocity estimate turned the learner's last layer into NaN for good, every
-    later solve failed and Adaptive crashed, with nothing counted. Now the estimate is rejected and
-    replaced, the learner never sees it, and the flight is as good as an undisturbed one."""
-    clean = _fly("adaptive", {})
-    record = _fly("adaptive", {100: fault})  # the estimate seen at t = 1 s
+    later solve failed and Adaptive and Static+OL crashed, with nothing counted. Now the estimate is
+    rejected and replaced, the learner never sees it, and the flight is as good as an undisturbed one."""
+    clean = _fly(controller, {})
+    record = _fly(controller, {100: fault})  # the estimate seen at t = 1 s
     assert record.completed and record.learner_finite is True
     assert record.counters["estimates_rejected"] == 1
     assert record.estimate_status[100] == EstimateStatus.REJECTED
