@@ -98,6 +98,10 @@ def test_help_documents_the_exit_codes(command, capsys):
     (["--duration", "inf"], "--duration: expected a finite number in (0, 86400] s"),
     (["--duration", "-1"], "--duration: expected a finite number"),
     (["--seed", "-3"], "--seed: expected an integer >= 0"),
+    (["--lr", "-1"], "--lr: expected a finite number > 0, got -1.0"),  # before: ignored by the Kalman learner
+    (["--learner", "sgd", "--lr", "inf"], "--lr: expected a finite number > 0"),
+    (["--batch-size", "0"], "--batch-size: expected an integer >= 1, got 0"),
+    (["--lr", "1e-3", "--options", '{"lr": 0}'], "--options: lr: expected a finite number > 0"),
     (["--scenario", "payload+nothing"], "nothing"),
     (["--reference", "spiral"], "--reference: expected one of"),
 ])

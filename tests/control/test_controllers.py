@@ -111,6 +111,13 @@ def test_options_are_validated():
         ActiveLearningOptions(estimate_std=(1.0, 0.0, 1.0, 1.0))
     with pytest.raises(ValueError, match="guard_rails"):
         ActiveLearningOptions(guard_rails="no")
+    for learner in ("sgd", "kalman"):  # SGD's fields are checked whatever the learner
+        for bad in (0.0, -1.0, float("nan"), float("inf")):
+            with pytest.raises(ValueError, match="lr: expected a finite number > 0"):
+                ActiveLearningOptions(learner=learner, lr=bad)
+        for bad in (0, 2.5, True):
+            with pytest.raises(ValueError, match="batch_size: expected an integer >= 1"):
+                ActiveLearningOptions(learner=learner, batch_size=bad)
     assert ActiveLearningOptions().guard_rails is True
     np.testing.assert_allclose(np.diag(ActiveLearningOptions(estimate_std=(1, 2, 3, 4)).prior_covariance),
                                np.repeat([1.0, 4.0, 9.0, 16.0], 3))

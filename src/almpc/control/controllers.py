@@ -239,6 +239,12 @@ class ActiveLearningOptions:
             object.__setattr__(self, "fixed_state_weights", tuple(float(v) for v in w))  # hashable
         if self.learner not in LEARNERS:
             raise ValueError(f"learner: expected one of {LEARNERS}, got {self.learner!r}")
+        # SGD's, checked whatever the learner: a bad value is an error even where it is not used
+        if not _finite_positive(self.lr):
+            raise ValueError(f"lr: expected a finite number > 0, got {self.lr!r}")
+        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int | np.integer) \
+                or self.batch_size < 1:
+            raise ValueError(f"batch_size: expected an integer >= 1, got {self.batch_size!r}")
         if self.epistemic and self.learner == "sgd":
             raise ValueError("epistemic: needs a learner with a posterior covariance, learner='kalman' or "
                              "'rls' (SGD has none)")

@@ -196,7 +196,10 @@ class FlightSetup:
         try:
             return ActiveLearningOptions(**fields)
         except (TypeError, ValueError) as err:
-            raise ValueError(f"options: {err}") from None
+            # a shortcut field (lr, ...) that options does not override is named as itself (the CLI's --lr)
+            field = str(err).partition(":")[0]
+            own = field in _OPTION_SHORTCUTS and field not in self.options
+            raise ValueError(str(err) if own else f"options: {err}") from None
 
     def physical_parameters(self):
         """The :class:`~almpc.systems.perturbation.PlantParameters` of ``plant_parameters``."""
