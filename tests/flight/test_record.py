@@ -198,3 +198,24 @@ def test_a_kept_flight_is_reused_only_with_the_same_setup_and_model_bytes():
     assert not _same_setup({**meta, "seed": 1}, setup, digest)
     assert not _same_setup(meta, FlightSetup("static", "payload", "circle", duration=1.0, lr=1e-3), digest)
     assert _model_digest(FlightSetup("nominal")) is None
+
+
+def test_every_counter_is_a_row_of_the_counter_table_in_docs_flight_md():
+    """docs/flight.md says what each counter means: one row per key the loop, the MPC, the
+    learner and the fault injectors report, and no row for a key that no longer exists."""
+    import re
+    from pathlib import Path
+
+    from almpc.control.controllers import CONTROLLER_COUNTERS
+    from almpc.flight import FlightSetup, fly
+    from almpc.flight.guards import EstimateGuard
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "flight.md").read_text()
+    section = doc.split("## Failure counters")[1].split("\n## ")[0]
+    rows = re.findall(r"^\| `(\w+)` \| [^|]+ \| (.+) \|$", section, flags=re.M)
+    documented = [key for key, meaning in rows if len(meaning.strip()) > 10]
+    assert len(documented) == len(set(documented)) == len(rows)
+    keys = {*EstimateGuard(PAPER_QUADROTOR, 0.01).counters, *CONTROLLER_COUNTERS, "faults_injected"}
+    assert set(documented) == keys
+    flown = fly(FlightSetup("static_ol", "default+nan_estimate:t=0.05", "hover", duration=0.1)).counters
+    assert set(flown) == keys  # a learned flight with a fault reports every one of them
