@@ -83,3 +83,21 @@ def test_the_rule_catches_upward_imports(tmp_path):
                      "from almpc.models import mlp\nfrom almpc import flight\n")
     flagged = [text.split(" imports ")[1].split(" ")[0] for text in _upward("sim", _imports(probe, depth=1))]
     assert sorted(flagged) == ["control", "flight", "models"]
+
+
+# Modules issue 9 renamed or removed: the second runner and modules not named for what they hold.
+GONE = ("sim_runner.py", "learning/beyond.py", "learning/studies.py", "evaluation/harness.py", "data/sim.py",
+        "uncertainty/fast.py")
+
+
+def test_one_runner_and_modules_named_for_what_they_hold():
+    import re
+
+    from almpc.control.controllers import CONTROLLER_NAMES
+
+    present = {p.relative_to(SRC).as_posix() for p in MODULES}
+    assert not [g for g in GONE if g in present or any(p.endswith(f"/{g}") for p in present)]
+    defining = [p.relative_to(SRC).as_posix() for p in MODULES
+                if re.search(r"^def make_controller\(", p.read_text(), flags=re.M)]
+    assert defining == ["control/controllers.py"]  # one registry, the geometric controller in it
+    assert "geometric" in CONTROLLER_NAMES
