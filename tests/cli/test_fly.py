@@ -262,3 +262,22 @@ def test_a_model_with_nan_weights_fails_every_solve_and_says_so(capsys):
     steps = len(record.t)
     assert record.counters["mpc_nonfinite_input"] == steps and record.counters["fallback_commands"] == steps
     assert np.all(np.isfinite(record.command))
+
+
+@pytest.mark.slow
+def test_plant_rotorpy_flies_a_learned_controller_on_collective_thrust_and_body_rates(capsys):
+    """``--plant rotorpy``: RotorPy's multirotor takes the learned controllers' collective thrust +
+    body rates (tracked by the onboard rate loop) and flies the same flight as almpc's simulator."""
+    pytest.importorskip("rotorpy")
+    from almpc.flight import FlightSetup, build
+
+    assert build(FlightSetup("static", plant="rotorpy")).controller.options.command == "rates"
+    argv = ["fly", "--controller", "static", "--reference", "circle", "--duration", "0.3", "--json"]
+    assert main([*argv, "--plant", "rotorpy"]) == 0
+    theirs = _json_line(capsys)
+    assert theirs["plant"] == "rotorpy" and theirs["completed"]
+    assert theirs["counters"]["mpc_success"] == theirs["steps"] == 30
+    assert main(argv) == 0
+    ours = _json_line(capsys)
+    for key in ("position_rmse_m", "max_position_error_m"):  # measured: equal to ~1e-9 m
+        assert theirs[key] == pytest.approx(ours[key], rel=0, abs=1e-6)
