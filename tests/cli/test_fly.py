@@ -217,6 +217,9 @@ def test_an_interrupted_experiment_keeps_its_flights_and_resumes(tmp_path, capsy
     assert flown == ["static_ol"]  # the two kept flights were read back, not flown again
     table = json.loads((tmp_path / "payload.json").read_text())
     assert [r["controller"] for r in table["rows"]] == ["nominal", "static", "static_ol"]
+    # the JSON rows carry every counter by kind and the crash time (null: none crashed)
+    assert all(r["counters"]["mpc_success"] > 0 and r["crash_times_s"] == [] for r in table["rows"])
+    assert all(r["crash_time_s"] is None and "mpc_qp_failed" in r["counters"] for r in table["per_seed"][0])
 
 
 def test_a_model_that_does_not_fit_the_flight_is_refused_naming_both(tmp_path, capsys):

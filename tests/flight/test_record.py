@@ -146,7 +146,9 @@ def test_seed_aggregation_means_stds_and_crash_counts():
         return {"controller": "a", "scenario": "s", "reference": "r", "position_rmse_m": rmse,
                 "crashed": crashed, "crash_reason": "ground contact" if crashed else "",
                 "status": "crashed" if crashed else "completed", "loop_rmse_m": loops,
-                "n_mpc_failed": n_mpc_failed, "learner_finite": not crashed}
+                "n_mpc_failed": n_mpc_failed, "learner_finite": not crashed,
+                "crash_time_s": 4.5 if crashed else None,
+                "counters": {"mpc_qp_failed": n_mpc_failed, "estimates_rejected_longest_run": n_mpc_failed}}
 
     seeds = [[row(1.0, False, [1.0, 2.0])], [row(3.0, False, [3.0, 4.0], 2)],
              [row(50.0, True, [9.0, 9.0], 5)]]
@@ -156,8 +158,12 @@ def test_seed_aggregation_means_stds_and_crash_counts():
     assert rows[0]["crashed"] == 1 and rows[0]["completed"] == 2 and rows[0]["seeds"] == 3
     assert rows[0]["loop_rmse_m"] == [2.0, 3.0] and rows[0]["crash_reasons"] == ["ground contact"]
     assert rows[0]["n_mpc_failed"] == 7 and rows[0]["learner_nonfinite"] == 1  # counters summed
+    # by kind in the JSON: summed, a longest run the longest; the crashed seeds' crash times
+    assert rows[0]["counters"] == {"mpc_qp_failed": 7, "estimates_rejected_longest_run": 5}
+    assert rows[0]["crash_times_s"] == [4.5]
     table = markdown_mean_std(rows)
     assert "2 ± 1" in table and "completed" in table and "n_mpc_failed" in table
+    assert "counters" not in table and "crash_time" not in table  # the table keeps the n_* columns
     none_completed = aggregate_seeds([[row(5.0, True, [1.0, 1.0])]])
     assert np.isnan(none_completed[0]["position_rmse_m"]) and "n/a" in markdown_mean_std(none_completed)
 

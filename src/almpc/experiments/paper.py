@@ -127,7 +127,9 @@ def _row(result: FlightRecord, **extra) -> dict:
             "crashed": result.crashed, "crash_reason": result.crash_reason, "flown_s": result.duration_s,
             "status": result.status, "step_ms_median": summary["step_total_ms_median"],
             **counter_columns(result.counters),
-            "learner_finite": result.learner_finite}
+            "learner_finite": result.learner_finite,
+            # for the JSON: the crash time and every counter by kind (the n_* columns sum them up)
+            "crash_time_s": result.crash_time_s, "counters": dict(result.counters)}
 
 
 def _fly(cfg: ExperimentConfig, model, log_subdir: str = "", **setup) -> FlightRecord:
@@ -592,7 +594,10 @@ def aggregate_seeds(rows_per_seed: list[list[dict]]) -> list[dict]:
     """One row per key (same order as the first seed's), never a silent mix of outcomes:
 
     - ``seeds``, ``crashed`` (seeds that crashed), ``completed`` (seeds that flew to the end),
-      ``learner_nonfinite`` (seeds whose learner ended non-finite), ``crash_reasons``;
+      ``learner_nonfinite`` (seeds whose learner ended non-finite), ``crash_reasons``,
+      ``crash_times_s`` (the crashed seeds' crash times, in seed order);
+    - ``counters`` (every counter by kind, JSON only) -> summed over every seed (``*_longest_run``:
+      the longest);
     - numbers -> ``<col>`` mean and ``<col>_std`` over the *completed* flights only (NaN when none
       completed: a crashed flight's RMSE covers a shorter, different flight);
     - lists -> element-wise mean over the completed flights;
@@ -610,7 +615,7 @@ def aggregate_seeds(rows_per_seed: list[list[dict]]) -> list[dict]:
         row["completed"] = len(done)
         row["learner_nonfinite"] = int(sum(r.get("learner_finite") is False for r in group))
         for key, value in first.items():
-            if key in row or key in ("crash_reason", "status", "learner_finite"):
+            if key in row or key in ("crash_reason", "status", "learner_finite", "crash_time_s", "counters"):
                 continue
             if key in COUNTER_COLUMNS or key.startswith("count_"):
                 row[key] = int(sum(r.get(key, 0) for r in group))
@@ -624,8 +629,18 @@ def aggregate_seeds(rows_per_seed: list[list[dict]]) -> list[dict]:
                 values = [r[key] for r in done]
                 row[key], row[f"{key}_std"] = _mean(values), _std(values)
         row["crash_reasons"] = sorted({r["crash_reason"] for r in group if r["crash_reason"]})
+        if "crash_time_s" in first:
+            row["crash_times_s"] = [r["crash_time_s"] for r in group if r.get("crash_time_s") is not None]
+        if "counters" in first:
+            row["counters"] = _sum_counters([r.get("counters", {}) for r in group])
         out.append(row)
     return out
+
+
+def _sum_counters(per_seed: list[dict]) -> dict:
+    """Counters summed over seeds; a ``*_longest_run`` is the longest of any seed."""
+    keys = list(dict.fromkeys(k for counters in per_seed for k in counters))
+    return {k: int((max if k.endswith("_longest_run") else sum)(c.get(k, 0) for c in per_seed)) for k in keys}
 
 
 def _mean(values) -> float:
@@ -647,7 +662,7 @@ def _display_columns(rows: list[dict]) -> tuple:
     keys = [k for k in _KEY_COLUMNS if k in first]
     means = [k for k in first if f"{k}_std" in first]
     counters = [k for k in COUNTER_COLUMNS if k in first]
-    lists = [k for k in first if isinstance(first[k], list) and k != "crash_reasons"]
+    lists = [k for k in first if isinstance(first[k], list) and k not in ("crash_reasons", "crash_times_s")]
     return (*keys, *means, "crashed", "completed", "seeds", "learner_nonfinite", *counters, *lists)
 
 
@@ -671,7 +686,8 @@ def markdown_mean_std(rows: list[dict]) -> str:
 AGGREGATION_NOTE = ("Numbers are mean ± std over the *completed* flights (`completed` of `seeds`); "
                     "`crashed` counts the seeds that crashed; `n_*` are failure counters summed over "
                     "every seed (MPC solves that did not succeed, fallback commands, rejected estimates, "
-                    "skipped / rejected / rolled-back learner updates; docs/flight.md).")
+                    "skipped / rejected / rolled-back learner updates; docs/flight.md); the JSON has "
+                    "every counter by kind (`counters`) and the crash times (`crash_times_s`).")
 
 
 def run_experiment(name: str, cfg: ExperimentConfig) -> tuple[list[dict], Path]:
