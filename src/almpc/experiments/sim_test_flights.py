@@ -44,6 +44,7 @@ def fly_test_trajectories(vehicle, names, *, scenario: str = "default", seed: in
 
 def main(argv=None) -> int:
     from almpc.flight.setup import CONTROL_DT
+    from almpc.io import check_output_file
     from almpc.systems.vehicles import get_vehicle
     from almpc.trajectories import TEST_TRAJECTORIES
 
@@ -55,9 +56,11 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1, help="plant seed (use one the training data did not)")
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, help="seconds per flight")
     p.add_argument("--trajectories", default=",".join(TEST_TRAJECTORIES))
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out")
     args = p.parse_args(argv)
     if args.out.suffix != ".parquet":
         raise ValueError(f"--out: expected a .parquet file name, got {args.out}")
+    check_output_file(args.out, force=args.force)  # before the flights, not after them
     names = [n.strip() for n in args.trajectories.split(",") if n.strip()]
     flights = fly_test_trajectories(get_vehicle(args.vehicle), names, scenario=args.scenario,
                                     seed=args.seed, duration=args.duration)
