@@ -82,6 +82,12 @@ def test_bad_arguments_exit_2(dataset, capsys):
                  "--models", "dicsrete=x.npz"]) == 2
     assert main(["evaluate-prediction", "--vehicle", "nope", "--data", str(dataset)]) == 2
     assert "error" in capsys.readouterr().err
+    # the arguments are checked before the data is read (a missing data path would be named otherwise)
+    for flag, value in (("--models", "discrete"), ("--horizons", "0.1,-1")):
+        argv = ["evaluate-prediction", "--vehicle", "crazyflie", "--data", "/no/such/dir", flag, value]
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"{flag}: expected" in err[0]
 
 
 def test_plot_writes_pngs(dataset, discrete_file, tmp_path, capsys):

@@ -92,6 +92,9 @@ def run(args) -> int:
         raise ValueError("--plot: needs --out DIR to write the PNGs into")
     if args.plot and args.metric == "nanobench":
         raise ValueError("--plot: draws the RMSE rollouts; use it with --metric rmse or both")
+    _parse_models(args.models)  # the arguments fail before the data is read, not after
+    if args.horizons:
+        _parse_horizons(args.horizons)
     if args.out is not None:
         from almpc.io import check_output_dir
 
