@@ -85,9 +85,10 @@ def test_the_rule_catches_upward_imports(tmp_path):
     assert sorted(flagged) == ["control", "flight", "models"]
 
 
-# Modules issue 9 renamed or removed: the second runner and modules not named for what they hold.
-GONE = ("sim_runner.py", "learning/beyond.py", "learning/studies.py", "evaluation/harness.py", "data/sim.py",
-        "uncertainty/fast.py")
+# Modules issue 9 renamed or removed: the second runner, the thrusts-only RotorPy bridge (now
+# almpc.plants.rotorpy) and modules not named for what they hold.
+GONE = ("sim_runner.py", "sim/rotorpy_bridge.py", "learning/beyond.py", "learning/studies.py",
+        "evaluation/harness.py", "data/sim.py", "uncertainty/fast.py")
 
 
 def test_one_runner_and_modules_named_for_what_they_hold():
