@@ -76,6 +76,20 @@ def test_ctrl_c_exits_130_and_keeps_a_log_marked_interrupted(tmp_path, capsys, m
     assert record.interrupted and len(record.t) == 40
 
 
+@pytest.mark.parametrize("command", [[], ["fly"], ["sim"], ["demo"], ["experiment"], ["train"], ["collect"]])
+def test_help_documents_the_exit_codes(command, capsys):
+    from almpc.cli import EXIT_OK
+
+    assert (EXIT_OK, EXIT_USAGE, EXIT_CRASHED, EXIT_INTERRUPTED) == (0, 2, 3, 130)  # the documented codes
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command, "--help"])
+    assert exit_info.value.code == EXIT_OK
+    text = " ".join(capsys.readouterr().out.split())  # argparse rewraps the epilog
+    for code, meaning in ((EXIT_OK, "completed"), (EXIT_USAGE, "bad input"),
+                          (EXIT_CRASHED, "a flight crashed"), (EXIT_INTERRUPTED, "interrupted")):
+        assert f"{code} {meaning}" in text, (code, meaning)
+
+
 @pytest.mark.parametrize(("argv", "flag"), [
     (["--options", '{"foo": 1}'], "--options: unknown key(s) ['foo']; valid keys"),
     (["--options", '{"lr": "fast"}'], "--options: lr expected float"),
@@ -84,6 +98,10 @@ def test_ctrl_c_exits_130_and_keeps_a_log_marked_interrupted(tmp_path, capsys, m
     (["--duration", "inf"], "--duration: expected a finite number in (0, 86400] s"),
     (["--duration", "-1"], "--duration: expected a finite number"),
     (["--seed", "-3"], "--seed: expected an integer >= 0"),
+    (["--learner", "sgd", "--lr", "-1"], "--lr: expected a finite number > 0, got -1.0"),
+    (["--learner", "sgd", "--lr", "inf"], "--lr: expected a finite number > 0"),
+    (["--learner", "sgd", "--batch-size", "0"], "--batch-size: expected an integer >= 1, got 0"),
+    (["--learner", "sgd", "--lr", "1e-3", "--options", '{"lr": 0}'], "--options: lr: expected a finite number > 0"),
     (["--scenario", "payload+nothing"], "nothing"),
     (["--reference", "spiral"], "--reference: expected one of"),
 ])
@@ -120,6 +138,20 @@ def test_outputs_are_checked_before_any_work(tmp_path, capsys, monkeypatch):
     assert "exists; pass --force" in capsys.readouterr().err
 
 
+def test_a_label_with_a_dot_keeps_its_whole_file_name(tmp_path, capsys):
+    """A fault parameter puts a dot into the label; the files used to lose everything after it
+    (``..._t-0.npz``: the reference and seed gone, so other flights overwrote them unchecked)."""
+    argv = ["fly", "--controller", "geometric", "--reference", "hover", "--duration", "0.2",
+            "--scenario", "default+nan_estimate:t=0.1", "--json", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    capsys.readouterr()
+    label = "geometric_default-nan_estimate-t-0.1_hover_s0"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"{label}.{f}" for f in ("npz", "parquet", "png")]
+    assert read_npz(tmp_path / f"{label}.npz").counters["faults_injected"] == 1
+    assert main(argv) == EXIT_USAGE  # the check before the work looks at the files written
+    assert f"already holds {label}.npz" in capsys.readouterr().err
+
+
 def test_sim_and_fly_are_the_same_flight(tmp_path):
     """One set of defaults: the same arguments give bit-identical records through both commands."""
     args = ["--controller", "static_ol", "--scenario", "payload", "--reference", "circle", "--duration", "1"]
@@ -129,6 +161,34 @@ def test_sim_and_fly_are_the_same_flight(tmp_path):
     b = read_npz(tmp_path / "fly" / "static_ol_payload_circle_s0.npz")
     for name in ("x_true", "x_est", "u_applied", "forward_error"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+@pytest.mark.parametrize(("command", "scenario"),
+                         [("sim", "ideal"), ("sim", "payload"), ("fly", "ideal"), ("demo", "payload")])
+def test_the_ut_prior_and_input_delay_come_from_the_scenario_flown(command, scenario, tmp_path, monkeypatch):
+    """``almpc sim`` used to take the learned controllers' UT prior (estimate noise) and input-delay
+    alignment from the ``default`` scenario whatever ``--scenario`` said; every command now takes
+    them from the scenario it flies (``ideal``: no noise (floored at 1e-6), no delay)."""
+    from almpc.control.controllers import estimate_std_of
+    from almpc.flight import setup as flight_setup
+    from almpc.sim import get_scenario
+
+    seen, real_build = [], flight_setup.build
+
+    def build_and_stop(setup, *args, **kw):
+        seen.append((setup.scenario, real_build(setup, *args, **kw).controller.options))
+        raise KeyboardInterrupt  # the options are what is checked: stop before flying
+
+    monkeypatch.setattr(flight_setup, "build", build_and_stop)
+    if command == "demo":  # the demo flies the payload scenario (no --scenario)
+        argv = ["demo", "--controller", "static_ua"]
+    else:
+        argv = [command, "--controller", "static_ua", "--scenario", scenario, "--reference", "hover"]
+    assert main([*argv, "--out", str(tmp_path)]) == EXIT_INTERRUPTED
+    flown = get_scenario(scenario)
+    assert seen[0][0] == scenario
+    assert seen[0][1].estimate_std == estimate_std_of(flown)
+    assert seen[0][1].input_delay_steps == flown.estimate_delay_steps + flown.command_delay_steps
 
 
 def test_an_interrupted_experiment_keeps_its_flights_and_resumes(tmp_path, capsys, monkeypatch):
@@ -157,6 +217,9 @@ def test_an_interrupted_experiment_keeps_its_flights_and_resumes(tmp_path, capsy
     assert flown == ["static_ol"]  # the two kept flights were read back, not flown again
     table = json.loads((tmp_path / "payload.json").read_text())
     assert [r["controller"] for r in table["rows"]] == ["nominal", "static", "static_ol"]
+    # the JSON rows carry every counter by kind and the crash time (null: none crashed)
+    assert all(r["counters"]["mpc_success"] > 0 and r["crash_times_s"] == [] for r in table["rows"])
+    assert all(r["crash_time_s"] is None and "mpc_qp_failed" in r["counters"] for r in table["per_seed"][0])
 
 
 def test_a_model_that_does_not_fit_the_flight_is_refused_naming_both(tmp_path, capsys):
@@ -243,3 +306,22 @@ def test_sgd_flags_reach_the_sgd_learner_and_the_defaults_are_the_setups():
     assert via_options.active_learning_options().lr == 1e-3
     assert setup_from_args(_flight_args()).as_dict() == FlightSetup().as_dict()  # kalman, lr/B untouched
     assert setup_from_args(_flight_args("--learner", "sgd")).as_dict() == FlightSetup(learner="sgd").as_dict()
+
+
+@pytest.mark.slow
+def test_plant_rotorpy_flies_a_learned_controller_on_collective_thrust_and_body_rates(capsys):
+    """``--plant rotorpy``: RotorPy's multirotor takes the learned controllers' collective thrust +
+    body rates (tracked by the onboard rate loop) and flies the same flight as almpc's simulator."""
+    pytest.importorskip("rotorpy")
+    from almpc.flight import FlightSetup, build
+
+    assert build(FlightSetup("static", plant="rotorpy")).controller.options.command == "rates"
+    argv = ["fly", "--controller", "static", "--reference", "circle", "--duration", "0.3", "--json"]
+    assert main([*argv, "--plant", "rotorpy"]) == 0
+    theirs = _json_line(capsys)
+    assert theirs["plant"] == "rotorpy" and theirs["completed"]
+    assert theirs["counters"]["mpc_success"] == theirs["steps"] == 30
+    assert main(argv) == 0
+    ours = _json_line(capsys)
+    for key in ("position_rmse_m", "max_position_error_m"):  # measured: equal to ~1e-9 m
+        assert theirs[key] == pytest.approx(ours[key], rel=0, abs=1e-6)

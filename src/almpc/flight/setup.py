@@ -196,7 +196,10 @@ class FlightSetup:
         try:
             return ActiveLearningOptions(**fields)
         except (TypeError, ValueError) as err:
-            raise ValueError(f"options: {err}") from None
+            # a shortcut field (lr, ...) that options does not override is named as itself (the CLI's --lr)
+            field = str(err).partition(":")[0]
+            own = field in _OPTION_SHORTCUTS and field not in self.options
+            raise ValueError(str(err) if own else f"options: {err}") from None
 
     def physical_parameters(self):
         """The :class:`~almpc.systems.perturbation.PlantParameters` of ``plant_parameters``."""
@@ -467,18 +470,19 @@ def fly(
 
 def write_record(record: FlightRecord, out: str | Path, formats=OUTPUT_FORMATS) -> list[Path]:
     """Write ``record`` as ``out.<format>`` for each of ``formats`` (plot last: a failing plot
-    cannot cost the data)."""
+    cannot cost the data). The format is appended, never swapped for a suffix: a label with a dot
+    (``..._rotor_loss-t-4-factor-0.6_hover_s0``) keeps its whole name."""
     from almpc.flight import plots
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     written = []
     if "npz" in formats:
-        written.append(record.to_npz(out.with_suffix(".npz")))
+        written.append(record.to_npz(out.with_name(f"{out.name}.npz")))
     if "parquet" in formats:
-        written.append(record.to_parquet(out.with_suffix(".parquet")))
+        written.append(record.to_parquet(out.with_name(f"{out.name}.parquet")))
     if "png" in formats:
-        written.append(plots.plot_flight(record, out.with_suffix(".png")))
+        written.append(plots.plot_flight(record, out.with_name(f"{out.name}.png")))
     return written
 
 
