@@ -101,7 +101,8 @@ def test_help_documents_the_exit_codes(command, capsys):
     (["--learner", "sgd", "--lr", "-1"], "--lr: expected a finite number > 0, got -1.0"),
     (["--learner", "sgd", "--lr", "inf"], "--lr: expected a finite number > 0"),
     (["--learner", "sgd", "--batch-size", "0"], "--batch-size: expected an integer >= 1, got 0"),
-    (["--learner", "sgd", "--lr", "1e-3", "--options", '{"lr": 0}'], "--options: lr: expected a finite number > 0"),
+    (["--learner", "sgd", "--lr", "1e-3", "--options", '{"lr": 0}'],
+     "--options: lr: expected a finite number > 0"),
     (["--scenario", "payload+nothing"], "nothing"),
     (["--reference", "spiral"], "--reference: expected one of"),
 ])
