@@ -266,6 +266,7 @@ def test_the_kalman_learner_is_selectable_and_its_options_are_validated():
     for field, bad in (("kalman_clip", -1.0), ("kalman_memory", 0.0), ("kalman_tracking_time", float("inf")),
                        ("kalman_prior_std", 0.0), ("kalman_weight_fraction", 2.0),
                        ("kalman_noise_window", -1.0), ("kalman_gain_lock", "some"),
+                       ("kalman_gain_trust", 0.0),
                        ("kalman_extrapolation_power", -0.5), ("kalman_extrapolation_power", float("nan"))):
         with pytest.raises(ValueError, match=field):
             ActiveLearningOptions(learner="kalman", **{field: bad})

@@ -269,3 +269,48 @@ def test_the_noise_scale_is_one_up_to_the_reference_features_and_grows_as_the_no
         assert learner.noise_scale(phi_ref) == pytest.approx(1.0, rel=1e-12)
         assert learner.noise_scale(0.5 * phi_ref) == 1.0  # inside the reference norm: the rule's noise
         assert learner.noise_scale(2.0 * phi_ref) == pytest.approx(expected, rel=1e-12)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_the_gain_trust_region_holds_every_input_gain_within_its_bound_of_the_offline_model(compiled):
+    """After every update the input gains ``c . W_j`` along an orthonormal basis of ``dphi/du`` at the
+    transition (Gram-Schmidt by numpy's QR: an independent implementation, signs aside) are within
+    ``gain_trust`` prior stds of the offline layer's (1e-9 relative); the free filter leaves that
+    range on the same stream; P stays symmetric PSD."""
+    from almpc.learning.online import feature_input_jacobian
+
+    model, stream = clean_stream(23, 60, scale=0.3)
+    trust = 0.3  # prior stds: small, so that this stream pushes the gains past it
+    # with the default mean reversion (without process noise, conditionings at earlier transitions
+    # leave no variance in W to condition on once their bases span it: H = 8 here)
+    bounded = kalman(model, compiled, gain_trust=trust, guard=None, memory=0.5)
+    free = kalman(model, compiled, guard=None, memory=0.5)
+    W0 = model.last_layer[0]
+    bound = trust * np.sqrt(bounded.prior_covariance[:, 0, 0])[:, None]         # (10, 1)
+    worst_free = 0.0
+    for x, u, x_next in stream:
+        bounded.observe(x, u, x_next)
+        free.observe(x, u, x_next)
+        basis, _ = np.linalg.qr(feature_input_jacobian(model, x, u))            # (H, 4)
+        drift = (bounded.last_layer[0] - W0) @ basis                             # (10, 4)
+        assert np.all(np.abs(drift) <= bound * (1 + 1e-9))
+        worst_free = max(worst_free, float(np.max(np.abs((free.last_layer[0] - W0) @ basis) / bound)))
+    assert worst_free > 1.5 and bounded.gain_trust_updates > 0  # the bound acts on this stream
+    for P in bounded.covariance:
+        np.testing.assert_allclose(P, P.T, atol=1e-15)
+        assert np.linalg.eigvalsh(P).min() > -1e-10
+
+
+def test_inside_its_bound_the_gain_trust_region_changes_nothing():
+    model, stream = clean_stream(24, 40, scale=0.3)
+    wide, free = kalman(model, gain_trust=1e6), kalman(model)
+    for x, u, x_next in stream:
+        assert wide.observe(x, u, x_next) == free.observe(x, u, x_next)
+    assert wide.gain_trust_updates == 0
+    np.testing.assert_array_equal(wide.covariance, free.covariance)
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, math.inf, math.nan])
+def test_a_bad_gain_trust_is_refused_naming_the_field(value):
+    with pytest.raises(ValueError, match="gain_trust"):
+        kalman(random_model(np.random.default_rng(25)), gain_trust=value)

@@ -163,6 +163,9 @@ class ActiveLearningOptions:
             Kalman options ``memory`` [s] (None: from the tracking time), ``prior_std`` [normalised],
             ``weight_fraction``, ``innovation_clip`` [std], ``noise_window`` [s] and
             ``extrapolation_power`` (KalmanLastLayer; defaults and their rules there).
+        kalman_gain_lock, kalman_gain_trust: KalmanLastLayer's ``gain_lock`` ("none" default) and
+            ``gain_trust`` (trust region on the input gains' drift from the offline model, in prior
+            stds; None: off).
         alpha, kappa, beta: unscented-transform parameters.
         estimate_std: UT prior std per block (p [m], v [m/s], theta [rad], w [rad/s]).
         max_ratio: clip of each uncertainty-aware weight relative to its base.
@@ -211,6 +214,7 @@ class ActiveLearningOptions:
     kalman_weight_fraction: float = 0.01
     kalman_noise_window: float | None = None
     kalman_gain_lock: str = "none"
+    kalman_gain_trust: float | None = None
     kalman_clip: float | None = 3.0
     kalman_extrapolation_power: float = 2.0
     alpha: float = 1e-3
@@ -292,6 +296,8 @@ def _check_kalman_options(opt: ActiveLearningOptions) -> None:
         ("kalman_noise_window", opt.kalman_noise_window is None or _positive(opt.kalman_noise_window),
          "> 0 s or None"),
         ("kalman_gain_lock", opt.kalman_gain_lock in GAIN_LOCKS, f"one of {GAIN_LOCKS}"),
+        ("kalman_gain_trust", opt.kalman_gain_trust is None or _finite_positive(opt.kalman_gain_trust),
+         "finite > 0 (prior stds) or None"),
     )
     for name, ok, expected in checks:
         if not ok:
@@ -418,7 +424,7 @@ class ActiveLearningMPC:
                                            weight_fraction=opt.kalman_weight_fraction,
                                            innovation_clip=opt.kalman_clip,
                                            noise_window=opt.kalman_noise_window,
-                                           gain_lock=opt.kalman_gain_lock,
+                                           gain_lock=opt.kalman_gain_lock, gain_trust=opt.kalman_gain_trust,
                                            extrapolation_power=opt.kalman_extrapolation_power,
                                            forward=forward, output=output, compiled=opt.compiled,
                                            guard=guard)

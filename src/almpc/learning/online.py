@@ -1028,6 +1028,53 @@ def _kalman_lock_compiled(theta, P, theta_before, basis, tiny):
                     P[j, h, g] -= Pc[h] * Pc[g] * inv_s
 
 
+@nb.njit(cache=True, nogil=True)
+def _kalman_gain_trust_compiled(theta, P, theta0, basis, bound, tiny):
+    """The gain trust region, in place; returns how many gains were held at their bound. For each
+    output ``j`` and each column ``c`` of ``basis (n-1, k)`` (orthonormal feature directions
+    ``dphi/du d``; the bias is not in them), the drift ``d = c . (W_j - W0_j)`` of the model's input
+    gain from the offline layer ``theta0`` is limited to ``bound_j``: beyond it ``(theta_j, P_j)`` is
+    conditioned (noise-free) on ``c . W_j = c . W0_j + sign(d) bound_j``. Columns are taken in turn
+    with ``d`` recomputed; a conditioned gain stays exact (its variance is then 0, so later
+    conditionings do not move it), one inside its bound can be moved out by them, hence repeated
+    passes until one conditions nothing (at most ``k + 1``). Columns with ``c^T P_j c <= tiny`` are
+    skipped."""
+    rows, n = theta.shape
+    k = basis.shape[1]
+    Pc = np.empty(n)
+    held = 0
+    for j in range(rows):
+        for _ in range(k + 1):
+            changed = False
+            for c in range(k):
+                d = 0.0
+                for h in range(n - 1):
+                    d += basis[h, c] * (theta[j, h] - theta0[j, h])
+                if -bound[j] <= d <= bound[j]:
+                    continue
+                excess = d - bound[j] if d > 0 else d + bound[j]
+                s = 0.0
+                for h in range(n):
+                    acc = 0.0
+                    for g in range(n - 1):
+                        acc += P[j, h, g] * basis[g, c]
+                    Pc[h] = acc
+                for h in range(n - 1):
+                    s += basis[h, c] * Pc[h]
+                if s <= tiny:
+                    continue
+                held += 1
+                changed = True
+                inv_s = 1.0 / s
+                for h in range(n):
+                    theta[j, h] -= Pc[h] * excess * inv_s
+                    for g in range(n):
+                        P[j, h, g] -= Pc[h] * Pc[g] * inv_s
+            if not changed:
+                break
+    return held
+
+
 def reference_features(model: DiscreteTimeMLP) -> np.ndarray:
     """``phi (H,)`` at the training data's mean network input (normalised input 0): the operating
     point at which :class:`KalmanLastLayer` sets its prior's output variance."""
@@ -1127,6 +1174,13 @@ class KalmanLastLayer(_PosteriorLastLayer):
             on the model's input gain ``W dphi/du d`` at the transition being unchanged (noise-free
             pseudo-measurements; :class:`SGDLastLayer`'s lock as a Bayesian constraint, so ``P``
             loses its variance along those directions too and the mean reversion restores it).
+        gain_trust: > 0 or None (off, default): trust region on the input gains, in prior stds. After
+            each update (and the lock), along each orthonormal direction ``c`` of ``dphi/du`` at the
+            transition (all four inputs), the gain ``c . W_j`` may differ from the offline layer's by
+            at most ``gain_trust sqrt(p_w_j)`` (``sqrt(p_w_j)``: the prior std of that gain, ``c``
+            unit); beyond it the filter is conditioned on the gain at the bound (noise-free, as the
+            lock). The gains still follow the data inside the prior's ``gain_trust``-std range;
+            counted as ``gain_trust_updates`` (updates with at least one gain held).
         forward, output, compiled: as :class:`SGDLastLayer` (the compiled forward pass, the guard's
             second prediction, compiled target and filter steps; equal to numpy to round-off).
         guard: :class:`GuardRails` (default) or None (raw); a rollback restores ``theta`` and ``P``.
@@ -1136,7 +1190,7 @@ class KalmanLastLayer(_PosteriorLastLayer):
                  memory: float | None = None,
                  prior_std: float = 1.0, weight_fraction: float = 0.01, innovation_clip: float | None = 3.0,
                  noise_window: float | None = None, gain_lock: str = "none",
-                 extrapolation_power: float = 2.0,
+                 extrapolation_power: float = 2.0, gain_trust: float | None = None,
                  forward=None, output=None, compiled: bool = False, guard: GuardRails | None = GuardRails()):
         noise_std, n_out = np.asarray(noise_std, float), model.output_std.size
         if noise_std.shape != (n_out,) or not np.all(np.isfinite(noise_std) & (noise_std > 0)):
@@ -1199,15 +1253,23 @@ class KalmanLastLayer(_PosteriorLastLayer):
         self._hidden = (tuple(np.ascontiguousarray(w) for w in model.weights[:-1]),
                         tuple(np.ascontiguousarray(b) for b in model.biases[:-1]))
         self._lock_tiny = 1e-12 * float(self._P0.max())
+        if gain_trust is not None and not (math.isfinite(gain_trust) and gain_trust > 0):
+            raise ValueError(f"gain_trust: expected a finite value > 0 (prior stds) or None, "
+                             f"got {gain_trust!r}")
+        self.gain_trust = None if gain_trust is None else float(gain_trust)
+        self._trust_D = np.ascontiguousarray(D)                       # every input direction
+        self._trust_bound = (np.zeros(W0.shape[0]) if gain_trust is None
+                             else self.gain_trust * np.sqrt(self._P0[:, 0]))  # (10,) normalised
         self._guard = _make_guard(guard)
         self.reset()
 
-    def _lock_basis(self, x, u) -> np.ndarray:
-        """``(H, k)`` orthonormal feature directions whose gain the lock keeps (:func:`gain_lock_basis`)."""
+    def _lock_basis(self, x, u, D=None) -> np.ndarray:
+        """``(H, k)`` orthonormal feature directions whose gain the lock keeps (:func:`gain_lock_basis`;
+        ``D``: other input directions, default the lock's)."""
         m = self.model
         x_n = x if m.frame == "world" else state_in_heading_frame(np.ascontiguousarray(x, dtype=float))
         h = (network_input(x_n, u) - m.input_mean) / m.input_std
-        return _lock_basis_compiled(h, self._lock_D, *self._hidden)
+        return _lock_basis_compiled(h, self._lock_D if D is None else D, *self._hidden)
 
     def reset(self) -> None:
         """Back to the prior (offline layer, ``P0``), counters zero."""
@@ -1215,6 +1277,7 @@ class KalmanLastLayer(_PosteriorLastLayer):
         self._P = np.stack([np.diag(p) for p in self._P0])
         self.innovations_clipped = 0
         self.extrapolated_updates = 0
+        self.gain_trust_updates = 0
         self.noise_variance = self.noise_floor.copy()
         self._r_est = self.noise_floor.copy()
         self.last_target = None
@@ -1320,6 +1383,10 @@ class KalmanLastLayer(_PosteriorLastLayer):
             P = P - Pphi[:, :, None] * Pphi[:, None, :] / S[:, None, None]
         if self.gain_lock != "none":
             _kalman_lock_compiled(theta, P, before, self._lock_basis(x_prev, u_prev), self._lock_tiny)
+        if self.gain_trust is not None:
+            basis = self._lock_basis(x_prev, u_prev, self._trust_D)
+            self.gain_trust_updates += _kalman_gain_trust_compiled(theta, P, self._theta0, basis,
+                                                                   self._trust_bound, self._lock_tiny) > 0
         self.last_target = target
         return theta, P
 
