@@ -278,6 +278,8 @@ def test_the_kalman_learner_is_selectable_and_its_options_are_validated():
     learner = flight.controller.learner
     assert isinstance(learner, KalmanLastLayer) and learner.lag == 5
     assert learner.extrapolation_power == 2.0  # the option's default reaches the learner
+    assert ActiveLearningOptions().kalman_gain_trust == 3.0 and learner.gain_trust == 3.0  # so does this one
+    assert learner.gain_lock == "none"
     # build() takes the measurement noise from the model file's offline validation RMSEs
     v, theta, w = offline_one_step_rmse(PAPER_QUADROTOR, None)
     std = flight.model.output_std

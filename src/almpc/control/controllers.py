@@ -164,8 +164,10 @@ class ActiveLearningOptions:
             ``weight_fraction``, ``innovation_clip`` [std], ``noise_window`` [s] and
             ``extrapolation_power`` (KalmanLastLayer; defaults and their rules there).
         kalman_gain_lock, kalman_gain_trust: KalmanLastLayer's ``gain_lock`` ("none" default) and
-            ``gain_trust`` (trust region on the input gains' drift from the offline model, in prior
-            stds; None: off).
+            ``gain_trust``, default 3: the learned input gains stay within 3 prior stds of the offline
+            model's at each transition (the innovation clip's 3 std; None: off). It removes the
+            rotor_loss crash and changes no ordinary flight by more than it improves mass growth
+            (docs/active_learning.md, "Input gains: lock or trust region").
         alpha, kappa, beta: unscented-transform parameters.
         estimate_std: UT prior std per block (p [m], v [m/s], theta [rad], w [rad/s]).
         max_ratio: clip of each uncertainty-aware weight relative to its base.
@@ -214,7 +216,7 @@ class ActiveLearningOptions:
     kalman_weight_fraction: float = 0.01
     kalman_noise_window: float | None = None
     kalman_gain_lock: str = "none"
-    kalman_gain_trust: float | None = None
+    kalman_gain_trust: float | None = 3.0
     kalman_clip: float | None = 3.0
     kalman_extrapolation_power: float = 2.0
     alpha: float = 1e-3

@@ -1174,13 +1174,14 @@ class KalmanLastLayer(_PosteriorLastLayer):
             on the model's input gain ``W dphi/du d`` at the transition being unchanged (noise-free
             pseudo-measurements; :class:`SGDLastLayer`'s lock as a Bayesian constraint, so ``P``
             loses its variance along those directions too and the mean reversion restores it).
-        gain_trust: > 0 or None (off, default): trust region on the input gains, in prior stds. After
-            each update (and the lock), along each orthonormal direction ``c`` of ``dphi/du`` at the
-            transition (all four inputs), the gain ``c . W_j`` may differ from the offline layer's by
-            at most ``gain_trust sqrt(p_w_j)`` (``sqrt(p_w_j)``: the prior std of that gain, ``c``
-            unit); beyond it the filter is conditioned on the gain at the bound (noise-free, as the
-            lock). The gains still follow the data inside the prior's ``gain_trust``-std range;
-            counted as ``gain_trust_updates`` (updates with at least one gain held).
+        gain_trust: > 0 or None (off, the class default; flights use ``ActiveLearningOptions``'s
+            3, docs/active_learning.md "Input gains: lock or trust region"): trust region on the
+            input gains, in prior stds. After each update (and the lock), along each orthonormal
+            direction ``c`` of ``dphi/du`` at the transition (all four inputs), the gain ``c . W_j``
+            may differ from the offline layer's by at most ``gain_trust sqrt(p_w_j)`` (the prior std
+            of that gain, ``c`` unit); beyond it the filter is conditioned on the gain at the bound
+            (noise-free, as the lock). Inside the prior's ``gain_trust``-std range the gains follow
+            the data as without it; counted as ``gain_trust_updates`` (updates with a gain held).
         forward, output, compiled: as :class:`SGDLastLayer` (the compiled forward pass, the guard's
             second prediction, compiled target and filter steps; equal to numpy to round-off).
         guard: :class:`GuardRails` (default) or None (raw); a rollback restores ``theta`` and ``P``.
