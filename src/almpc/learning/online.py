@@ -59,7 +59,11 @@ drift took the shipped model's collective-thrust gain to ~1/3 of the true one an
 vehicle (docs/active_learning.md, "Mass growth"). ``gain_lock`` projects each step onto the
 directions that leave ``W dphi/du`` unchanged at the newest transition, along the collective
 input ``(1, 1, 1, 1)`` ("collective") or along every input ("all"): the value at the operating
-point is still fitted, the input gain stays the offline model's there.
+point is still fitted, the input gain stays the offline model's there. The Kalman learner has, on
+by default in flights, a softer form: a trust region that keeps each input gain within 3 prior stds
+of the offline model's (``gain_trust``; the lock costs mass growth ~3x its RMSE, the trust region
+leaves the ordinary flights measured bit-identical but mass growth, 3-4 % better;
+docs/active_learning.md, "Input gains: lock or trust region").
 
 Guard rails (beyond the paper, on by default; ``guard=None`` is the paper's raw learner, bit for
 bit): :class:`GuardRails` screens every transition before it reaches the buffer, rejects an update
