@@ -1276,6 +1276,14 @@ class KalmanLastLayer(_PosteriorLastLayer):
         h = (network_input(x_n, u) - m.input_mean) / m.input_std
         return _lock_basis_compiled(h, self._lock_D if D is None else D, *self._hidden)
 
+    def _gain_may_pass_bound(self, theta) -> bool:
+        """Whether any output's weight drift ``|W_j - W0_j|`` exceeds its trust bound: a gain along a
+        unit direction ``c`` drifts by ``|c . (W_j - W0_j)| <= |W_j - W0_j|``, so below every bound
+        the trust region cannot act and its basis is not computed (per update, best of 7 rounds:
+        69 us without the trust region, 85 us with it and this check, +40-60 us without the check)."""
+        drift = theta[:, :-1] - self._theta0[:, :-1]
+        return bool(np.any(np.einsum("jh,jh->j", drift, drift) > self._trust_bound ** 2))
+
     def reset(self) -> None:
         """Back to the prior (offline layer, ``P0``), counters zero."""
         self._theta = self._theta0.copy()
@@ -1388,7 +1396,7 @@ class KalmanLastLayer(_PosteriorLastLayer):
             P = P - Pphi[:, :, None] * Pphi[:, None, :] / S[:, None, None]
         if self.gain_lock != "none":
             _kalman_lock_compiled(theta, P, before, self._lock_basis(x_prev, u_prev), self._lock_tiny)
-        if self.gain_trust is not None:
+        if self.gain_trust is not None and self._gain_may_pass_bound(theta):
             basis = self._lock_basis(x_prev, u_prev, self._trust_D)
             self.gain_trust_updates += _kalman_gain_trust_compiled(theta, P, self._theta0, basis,
                                                                    self._trust_bound, self._lock_tiny) > 0
