@@ -273,6 +273,7 @@ def test_the_kalman_learner_is_selectable_and_its_options_are_validated():
     for field, bad in (("kalman_clip", -1.0), ("kalman_memory", 0.0), ("kalman_tracking_time", float("inf")),
                        ("kalman_prior_std", 0.0), ("kalman_weight_fraction", 2.0),
                        ("kalman_noise_window", -1.0), ("kalman_gain_lock", "some"),
+                       ("kalman_gain_trust", 0.0),
                        ("kalman_extrapolation_power", -0.5), ("kalman_extrapolation_power", float("nan"))):
         with pytest.raises(ValueError, match=field):
             ActiveLearningOptions(learner="kalman", **{field: bad})
@@ -284,6 +285,8 @@ def test_the_kalman_learner_is_selectable_and_its_options_are_validated():
     learner = flight.controller.learner
     assert isinstance(learner, KalmanLastLayer) and learner.lag == 5
     assert learner.extrapolation_power == 2.0  # the option's default reaches the learner
+    assert ActiveLearningOptions().kalman_gain_trust == 3.0 and learner.gain_trust == 3.0  # so does this one
+    assert learner.gain_lock == "none"
     # build() takes the measurement noise from the model file's offline validation RMSEs
     v, theta, w = offline_one_step_rmse(PAPER_QUADROTOR, None)
     std = flight.model.output_std

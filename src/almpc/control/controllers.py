@@ -170,6 +170,11 @@ class ActiveLearningOptions:
             ``extrapolation_power``, ``adapt_window`` [s] (None: off; the innovation-adaptive
             covariance), ``adapt_false_alarm``, ``adapt_inflate`` and ``adapt_outputs`` (KalmanLastLayer;
             defaults and their rules there).
+        kalman_gain_lock, kalman_gain_trust: KalmanLastLayer's ``gain_lock`` ("none" default) and
+            ``gain_trust``, default 3: the learned input gains stay within 3 prior stds of the offline
+            model's at each transition (the innovation clip's 3 std; None: off). It removes the
+            rotor_loss crash and changes no ordinary flight by more than it improves mass growth
+            (docs/active_learning.md, "Input gains: lock or trust region").
         alpha, kappa, beta: unscented-transform parameters.
         estimate_std: UT prior std per block (p [m], v [m/s], theta [rad], w [rad/s]).
         max_ratio: clip of each uncertainty-aware weight relative to its base.
@@ -218,6 +223,7 @@ class ActiveLearningOptions:
     kalman_weight_fraction: float = 0.01
     kalman_noise_window: float | None = None
     kalman_gain_lock: str = "none"
+    kalman_gain_trust: float | None = 3.0
     kalman_clip: float | None = 3.0
     kalman_extrapolation_power: float = 2.0
     kalman_adapt_window: float | None = None
@@ -315,6 +321,8 @@ def _check_kalman_options(opt: ActiveLearningOptions) -> None:
          and opt.kalman_adapt_false_alarm < 1, "in (0, 1)"),
         ("kalman_adapt_inflate", opt.kalman_adapt_inflate in ("prior", "bias"), "'prior' or 'bias'"),
         ("kalman_adapt_outputs", opt.kalman_adapt_outputs in ("all", "v_w"), "'all' or 'v_w'"),
+        ("kalman_gain_trust", opt.kalman_gain_trust is None or _finite_positive(opt.kalman_gain_trust),
+         "finite > 0 (prior stds) or None"),
     )
     for name, ok, expected in checks:
         if not ok:
@@ -441,7 +449,7 @@ class ActiveLearningMPC:
                                            weight_fraction=opt.kalman_weight_fraction,
                                            innovation_clip=opt.kalman_clip,
                                            noise_window=opt.kalman_noise_window,
-                                           gain_lock=opt.kalman_gain_lock,
+                                           gain_lock=opt.kalman_gain_lock, gain_trust=opt.kalman_gain_trust,
                                            extrapolation_power=opt.kalman_extrapolation_power,
                                            adapt_window=opt.kalman_adapt_window,
                                            adapt_false_alarm=opt.kalman_adapt_false_alarm,

@@ -59,7 +59,11 @@ drift took the shipped model's collective-thrust gain to ~1/3 of the true one an
 vehicle (docs/active_learning.md, "Mass growth"). ``gain_lock`` projects each step onto the
 directions that leave ``W dphi/du`` unchanged at the newest transition, along the collective
 input ``(1, 1, 1, 1)`` ("collective") or along every input ("all"): the value at the operating
-point is still fitted, the input gain stays the offline model's there.
+point is still fitted, the input gain stays the offline model's there. The Kalman learner has, on
+by default in flights, a softer form: a trust region that keeps each input gain within 3 prior stds
+of the offline model's (``gain_trust``; the lock costs mass growth ~3x its RMSE, the trust region
+leaves the ordinary flights measured bit-identical but mass growth, 3-4 % better;
+docs/active_learning.md, "Input gains: lock or trust region").
 
 Guard rails (beyond the paper, on by default; ``guard=None`` is the paper's raw learner, bit for
 bit): :class:`GuardRails` screens every transition before it reaches the buffer, rejects an update
@@ -1031,6 +1035,53 @@ def _kalman_lock_compiled(theta, P, theta_before, basis, tiny):
                     P[j, h, g] -= Pc[h] * Pc[g] * inv_s
 
 
+@nb.njit(cache=True, nogil=True)
+def _kalman_gain_trust_compiled(theta, P, theta0, basis, bound, tiny):
+    """The gain trust region, in place; returns how many gains were held at their bound. For each
+    output ``j`` and each column ``c`` of ``basis (n-1, k)`` (orthonormal feature directions
+    ``dphi/du d``; the bias is not in them), the drift ``d = c . (W_j - W0_j)`` of the model's input
+    gain from the offline layer ``theta0`` is limited to ``bound_j``: beyond it ``(theta_j, P_j)`` is
+    conditioned (noise-free) on ``c . W_j = c . W0_j + sign(d) bound_j``. Columns are taken in turn
+    with ``d`` recomputed; a conditioned gain stays exact (its variance is then 0, so later
+    conditionings do not move it), one inside its bound can be moved out by them, hence repeated
+    passes until one conditions nothing (at most ``k + 1``). Columns with ``c^T P_j c <= tiny`` are
+    skipped."""
+    rows, n = theta.shape
+    k = basis.shape[1]
+    Pc = np.empty(n)
+    held = 0
+    for j in range(rows):
+        for _ in range(k + 1):
+            changed = False
+            for c in range(k):
+                d = 0.0
+                for h in range(n - 1):
+                    d += basis[h, c] * (theta[j, h] - theta0[j, h])
+                if -bound[j] <= d <= bound[j]:
+                    continue
+                excess = d - bound[j] if d > 0 else d + bound[j]
+                s = 0.0
+                for h in range(n):
+                    acc = 0.0
+                    for g in range(n - 1):
+                        acc += P[j, h, g] * basis[g, c]
+                    Pc[h] = acc
+                for h in range(n - 1):
+                    s += basis[h, c] * Pc[h]
+                if s <= tiny:
+                    continue
+                held += 1
+                changed = True
+                inv_s = 1.0 / s
+                for h in range(n):
+                    theta[j, h] -= Pc[h] * excess * inv_s
+                    for g in range(n):
+                        P[j, h, g] -= Pc[h] * Pc[g] * inv_s
+            if not changed:
+                break
+    return held
+
+
 def reference_features(model: DiscreteTimeMLP) -> np.ndarray:
     """``phi (H,)`` at the training data's mean network input (normalised input 0): the operating
     point at which :class:`KalmanLastLayer` sets its prior's output variance."""
@@ -1281,6 +1332,14 @@ class KalmanLastLayer(_PosteriorLastLayer):
             on the model's input gain ``W dphi/du d`` at the transition being unchanged (noise-free
             pseudo-measurements; :class:`SGDLastLayer`'s lock as a Bayesian constraint, so ``P``
             loses its variance along those directions too and the mean reversion restores it).
+        gain_trust: > 0 or None (off, the class default; flights use ``ActiveLearningOptions``'s
+            3, docs/active_learning.md "Input gains: lock or trust region"): trust region on the
+            input gains, in prior stds. After each update (and the lock), along each orthonormal
+            direction ``c`` of ``dphi/du`` at the transition (all four inputs), the gain ``c . W_j``
+            may differ from the offline layer's by at most ``gain_trust sqrt(p_w_j)`` (the prior std
+            of that gain, ``c`` unit); beyond it the filter is conditioned on the gain at the bound
+            (noise-free, as the lock). Inside the prior's ``gain_trust``-std range the gains follow
+            the data as without it; counted as ``gain_trust_updates`` (updates with a gain held).
         forward, output, compiled: as :class:`SGDLastLayer` (the compiled forward pass, the guard's
             second prediction, compiled target and filter steps; equal to numpy to round-off).
         guard: :class:`GuardRails` (default) or None (raw); a rollback restores ``theta`` and ``P``.
@@ -1290,7 +1349,7 @@ class KalmanLastLayer(_PosteriorLastLayer):
                  memory: float | None = None,
                  prior_std: float = 1.0, weight_fraction: float = 0.01, innovation_clip: float | None = 3.0,
                  noise_window: float | None = None, gain_lock: str = "none",
-                 extrapolation_power: float = 2.0,
+                 extrapolation_power: float = 2.0, gain_trust: float | None = None,
                  adapt_window: float | None = None, adapt_false_alarm: float = 1e-4,
                  adapt_baseline: float = 5.0, adapt_inflate: str = "prior", adapt_outputs: str = "all",
                  forward=None, output=None, compiled: bool = False, guard: GuardRails | None = GuardRails()):
@@ -1365,6 +1424,13 @@ class KalmanLastLayer(_PosteriorLastLayer):
         if adapt_inflate not in ADAPT_INFLATIONS:
             raise ValueError(f"adapt_inflate: expected one of {ADAPT_INFLATIONS}, got {adapt_inflate!r}")
         self.adapt_inflate = adapt_inflate
+        if gain_trust is not None and not (math.isfinite(gain_trust) and gain_trust > 0):
+            raise ValueError(f"gain_trust: expected a finite value > 0 (prior stds) or None, "
+                             f"got {gain_trust!r}")
+        self.gain_trust = None if gain_trust is None else float(gain_trust)
+        self._trust_D = np.ascontiguousarray(D)                       # every input direction
+        self._trust_bound = (np.zeros(W0.shape[0]) if gain_trust is None
+                             else self.gain_trust * np.sqrt(self._P0[:, 0]))  # (10,) normalised
         self._guard = _make_guard(guard)
         self.reset()
 
@@ -1382,12 +1448,21 @@ class KalmanLastLayer(_PosteriorLastLayer):
         return InnovationMonitor(self._adapt_idx.size, window, self.lag, false_alarm,
                                  max(window, int(round(baseline / dt_update))))
 
-    def _lock_basis(self, x, u) -> np.ndarray:
-        """``(H, k)`` orthonormal feature directions whose gain the lock keeps (:func:`gain_lock_basis`)."""
+    def _lock_basis(self, x, u, D=None) -> np.ndarray:
+        """``(H, k)`` orthonormal feature directions whose gain the lock keeps (:func:`gain_lock_basis`;
+        ``D``: other input directions, default the lock's)."""
         m = self.model
         x_n = x if m.frame == "world" else state_in_heading_frame(np.ascontiguousarray(x, dtype=float))
         h = (network_input(x_n, u) - m.input_mean) / m.input_std
-        return _lock_basis_compiled(h, self._lock_D, *self._hidden)
+        return _lock_basis_compiled(h, self._lock_D if D is None else D, *self._hidden)
+
+    def _gain_may_pass_bound(self, theta) -> bool:
+        """Whether any output's weight drift ``|W_j - W0_j|`` exceeds its trust bound: a gain along a
+        unit direction ``c`` drifts by ``|c . (W_j - W0_j)| <= |W_j - W0_j|``, so below every bound
+        the trust region cannot act and its basis is not computed (per update, best of 7 rounds:
+        69 us without the trust region, 85 us with it and this check, +40-60 us without the check)."""
+        drift = theta[:, :-1] - self._theta0[:, :-1]
+        return bool(np.any(np.einsum("jh,jh->j", drift, drift) > self._trust_bound ** 2))
 
     def reset(self) -> None:
         """Back to the prior (offline layer, ``P0``), counters zero."""
@@ -1399,6 +1474,7 @@ class KalmanLastLayer(_PosteriorLastLayer):
         self.last_nis = None
         if self._monitor is not None:
             self._monitor.reset()
+        self.gain_trust_updates = 0
         self.noise_variance = self.noise_floor.copy()
         self._r_est = self.noise_floor.copy()
         self.last_target = None
@@ -1548,6 +1624,10 @@ class KalmanLastLayer(_PosteriorLastLayer):
             P = P - Pphi[:, :, None] * Pphi[:, None, :] / S[:, None, None]
         if self.gain_lock != "none":
             _kalman_lock_compiled(theta, P, before, self._lock_basis(x_prev, u_prev), self._lock_tiny)
+        if self.gain_trust is not None and self._gain_may_pass_bound(theta):
+            basis = self._lock_basis(x_prev, u_prev, self._trust_D)
+            self.gain_trust_updates += _kalman_gain_trust_compiled(theta, P, self._theta0, basis,
+                                                                   self._trust_bound, self._lock_tiny) > 0
         self.last_target = target
         return theta, P
 
