@@ -99,6 +99,18 @@ def test_a_learner_shock_is_rolled_back_by_the_guard_rails():
     assert record.counters["learner_rolled_back"] >= 1
 
 
+@pytest.mark.parametrize("learner", ["sgd", "kalman"])
+def test_a_learner_shock_in_hover_is_rolled_back_within_a_tenth_of_a_second(learner):
+    """The paired evidence (GuardRails' CUSUM) sees the shocked layer on its first transitions: the
+    flight ends 10 steps after the shock with the layer rolled back once (the mean-ratio rule alone
+    needs 50 transitions), the vehicle within 2 cm of the reference."""
+    record = fly(FlightSetup("adaptive", "default+learner_shock:t=0.5", "hover", duration=0.6,
+                             learner=learner))
+    assert record.completed and record.learner_finite and record.counters["faults_injected"] == 1
+    assert record.counters["learner_rolled_back"] == 1
+    assert record.position_error.max() < 0.02
+
+
 def _fly_frozen(fault: str, factor: float, steps: int = 20, **guard_kw):
     """Open-loop thrusts (hover x ``factor``) on the noise-free nominal plant with ``fault``,
     through the loop with the estimate guard; returns (steps, controller, guard)."""

@@ -178,7 +178,7 @@ def test_a_diverging_learner_rolls_back_to_the_offline_layer(kind):
             np.testing.assert_array_equal(learner.last_layer[0], W0)
             np.testing.assert_array_equal(learner.last_layer[1], b0)
             assert learner.num_buffered == 0
-    assert rolled_at is not None and rolled_at < 100
+    assert rolled_at is not None and rolled_at < 80
     assert max(errors[:rolled_at + 1]) > 10 * rails.divergence_factor * np.median(errors[:5])
     assert learner.counters["rolled_back"] >= 1 and learner.counters["rejected_update"] == 0
 
@@ -283,3 +283,101 @@ def test_the_rate_floor_and_its_arguments():
                {"stable_step": 0.0}, {"stable_step": float("inf")}):
         with pytest.raises(ValueError, match=next(iter(kw))):
             GuardRails(**kw)
+
+
+SHOCKABLE = ("sgd", "sgd_compiled", "kalman", "kalman_compiled")  # (the learners with set_last_layer)
+
+
+def noisy_stream(seed: int, n: int, noise: float = 1e-3, change_at: int | None = None):
+    """``n`` transitions of a shifted (learnable) truth with Gaussian noise of std ``noise`` on the
+    measured position, velocity and body rate; from ``change_at`` on the truth is shifted once more
+    (the world changed, as with a payload)."""
+    rng = np.random.default_rng(seed)
+    model = random_model(rng)
+    truth = shifted_truth(model, rng, scale=0.05)
+    later = shifted_truth(truth, rng, scale=0.1)
+    stream = []
+    for k in range(n):
+        x, u = random_transition(rng)
+        x_next = (later if change_at is not None and k >= change_at else truth).step(x, u)
+        x_next[:6] += noise * rng.standard_normal(6)
+        x_next[10:] += noise * rng.standard_normal(3)
+        stream.append((x, u, x_next))
+    return model, stream
+
+
+def shock(learner, rng, scale: float = 0.5) -> None:
+    """The fault ``learner_shock``: relative Gaussian noise of std ``scale`` on the current layer."""
+    W, b = learner.last_layer
+    learner.set_last_layer(W * (1 + scale * rng.standard_normal(W.shape)),
+                           b * (1 + scale * rng.standard_normal(b.shape)))
+
+
+def test_the_paired_evidence_rolls_back_when_the_closed_form_says():
+    """A current layer ``r`` times worse than the reference on every transition (constant errors):
+    ``z = r - 1`` clipped at ``cusum_clip``, ``S_n = n (z - drift)``, rolled back at the first ``n``
+    with ``S_n >= threshold``: ratio 2 -> 40, 3.5 -> 10, 100 -> 4 (clipped at 6), 1.4 (below 1 + drift)
+    never; the mean-ratio rule (factor 4) never fires below ratio 4. No snapshot while ``S > 0``."""
+    from almpc.learning.online import _Guard
+
+    rails = GuardRails()
+    for ratio, expected in ((2.0, 40), (100.0, 4), (1.4, None), (3.5, 10)):
+        g = _Guard(rails)
+        g.reset((np.zeros(2),))
+        fired = next((n for n in range(1, 1001) if g.record(ratio * 1e-3, 1e-3)), None)
+        assert fired == expected, ratio
+        if expected is None:
+            assert g.evidence == 0.0 and g.streak == 0
+    g = _Guard(rails)
+    g.reset((np.zeros(2),))
+    for _ in range(rails.snapshot_every):  # better than the reference on every transition
+        g.record(0.5e-3, 1e-3)
+    assert g.evidence == 0.0 and g.snapshot_due()
+    g.evidence = 1.0  # pending evidence: mean(e) <= mean(e_ref) alone is no snapshot
+    assert not g.snapshot_due()
+
+
+@pytest.mark.parametrize("kind", SHOCKABLE)
+def test_a_shocked_layer_is_rolled_back_within_a_few_transitions(kind):
+    """300 noisy transitions (no rollback), then the layer gets the fault's relative noise 0.5: the
+    paired evidence rolls it back to the last good layer within 8 transitions (the mean-ratio rule
+    alone needs its 50); the layer after it is the reference layer, finite, and the learner goes on
+    learning without a second rollback."""
+    model, stream = noisy_stream(10, 450)
+    rng = np.random.default_rng(11)
+    learner = make_learner(kind, model)
+    old_rule = make_learner(kind, model, guard=GuardRails(cusum_threshold=1e300))
+    for x, u, x_next in stream[:300]:
+        learner.observe(x, u, x_next)
+        old_rule.observe(x, u, x_next)
+    assert learner.counters == dict.fromkeys(LEARNER_COUNTERS, 0)
+    good = [a.copy() for a in learner._guard.good]
+    shock(learner, rng)
+    shock(old_rule, np.random.default_rng(11))
+    rolled_at = old_rolled_at = None
+    for k, (x, u, x_next) in enumerate(stream[300:]):
+        learner.observe(x, u, x_next)
+        old_rule.observe(x, u, x_next)
+        if rolled_at is None and learner.counters["rolled_back"]:
+            rolled_at = k
+            W, b = learner.last_layer
+            ref_W, ref_b = (good[0], good[1]) if kind.startswith("sgd") else (good[0][:, :-1], good[0][:, -1])
+            np.testing.assert_array_equal(W, ref_W)
+            np.testing.assert_array_equal(b, ref_b)
+        if old_rolled_at is None and old_rule.counters["rolled_back"]:
+            old_rolled_at = k
+    assert rolled_at is not None and rolled_at < 8
+    assert old_rolled_at is None or old_rolled_at >= GuardRails().divergence_steps - 1
+    assert learner.counters["rolled_back"] == 1 and all(np.all(np.isfinite(a)) for a in learner.last_layer)
+
+
+@pytest.mark.parametrize("kind", LEARNERS)
+def test_no_rollback_on_a_noisy_stream_whose_world_changes(kind):
+    """Noisy transitions whose truth shifts at k = 200 (a payload): the current layer adapts, the
+    reference does not, so ``e - e_ref`` is negative or small: no guard fires in 500 transitions."""
+    model, stream = noisy_stream(12, 500, change_at=200)
+    learner = make_learner(kind, model)
+    for x, u, x_next in stream:
+        learner.observe(x, u, x_next)
+    assert learner.counters == dict.fromkeys(LEARNER_COUNTERS, 0)
+    assert learner._guard.evidence < GuardRails().cusum_threshold / 4

@@ -330,8 +330,26 @@ class GuardRails:
     ``mean(e) > divergence_factor * mean(e_ref)`` on ``divergence_steps`` consecutive accepted
     transitions, or the current layer's prediction is non-finite, the layer goes back to the
     reference layer and the buffer is emptied -> rolled_back. Every ``snapshot_every`` accepted
-    transitions with ``mean(e) <= mean(e_ref)`` the current layer becomes the reference ("last
-    good") layer. A change of the world (a payload) raises ``e`` and ``e_ref`` alike: no rollback.
+    transitions with ``mean(e) <= mean(e_ref)`` and no pending evidence (``S = 0``, below) the
+    current layer becomes the reference ("last good") layer. A change of the world (a payload)
+    raises ``e`` and ``e_ref`` alike: no rollback.
+
+    Paired evidence (a CUSUM on the same transitions): both layers predict the same transition, so
+    ``e - e_ref`` holds no part of the error both share (the estimate's noise, the input varying
+    inside one model step, a state the network knows badly); the ratio of the means above does, and
+    a shocked layer that flies the vehicle into such states keeps ``mean(e) / mean(e_ref)`` near 2
+    (measured: docs/faults.md) while it is wrong on every transition. Per accepted transition
+    ``z = clip((e - e_ref) / mean(e_ref), -cusum_clip, cusum_clip)`` (the excess in units of the
+    reference's mean error: for Gaussian residuals the log-likelihood ratio of "the reference is
+    right" over "the current layer is right" is ``(e - e_ref) / (2 sigma^2)``, this up to the
+    constant ``2 sigma^2 / mean(e_ref)``), ``S <- max(0, S + z - cusum_drift)``; ``S >=
+    cusum_threshold`` rolls back as above. ``cusum_drift = 0.5``: a current layer up to 1.5 times
+    worse than the reference on each transition gathers no evidence (SGD noise, a Kalman layer
+    chasing a swinging payload); ``cusum_clip = 6``: one transition adds at most 5.5, so an estimate
+    jump the screening let through (it ends one transition and starts another) cannot roll back
+    alone (<= 11); ``cusum_threshold = 20``: at least 4 transitions at the clip (40 ms at 100 Hz:
+    a shocked layer flies violent commands from the 5th step on, measured), 40 at twice the
+    reference's error. On the shipped model's ordinary flights ``S`` stays below 5 (docs/faults.md).
 
     Rate after a rollback (learners with a learning rate: SGD): each rollback multiplies the rate
     the learner steps at by ``rollback_lr_factor``, down to ``min_lr_fraction`` of its configured
@@ -370,6 +388,9 @@ class GuardRails:
     divergence_window: int = 20
     divergence_steps: int = 50
     snapshot_every: int = 50
+    cusum_drift: float = 0.5
+    cusum_clip: float = 6.0
+    cusum_threshold: float = 20.0
     rollback_lr_factor: float = 0.5
     min_lr_fraction: float = 0.01
     stable_step: float | None = 0.1
@@ -383,7 +404,7 @@ class GuardRails:
             raise ValueError(f"GuardRails.stable_step: expected a finite value > 0 or None (off), "
                              f"got {self.stable_step!r}")
         for name in ("quaternion_tolerance", "max_forward_error", "outlier_factor", "min_outlier_error",
-                     "divergence_factor"):
+                     "divergence_factor", "cusum_drift", "cusum_clip", "cusum_threshold"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"GuardRails.{name}: expected a finite value > 0, got {value!r}")
@@ -457,6 +478,7 @@ class _Guard:
         self.scale = 0.0         # exponential mean of e_ref over accepted transitions
         self.mean_err = self.mean_ref = 0.0
         self.streak = 0          # consecutive accepted transitions with mean(e) > factor mean(e_ref)
+        self.evidence = 0.0      # CUSUM S of the paired excess (e - e_ref) / mean(e_ref)
         self.rate_scale = 1.0    # multiplier of the learning rate, lowered by rollbacks
 
     def screen(self, x_prev, u_prev, x_now, trusted: bool) -> bool:
@@ -490,14 +512,21 @@ class _Guard:
         a = self._a_div if self.accepted > 1 else 1.0
         self.mean_err += a * (err - self.mean_err)
         self.mean_ref += a * (err_ref - self.mean_ref)
-        if self.mean_err > self.rails.divergence_factor * self.mean_ref:
+        r = self.rails
+        if self.mean_err > r.divergence_factor * self.mean_ref:
             self.streak += 1
         else:
             self.streak = 0
-        return self.streak >= self.rails.divergence_steps
+        if err != err_ref:  # (the current layer is the reference one: z = 0, no division)
+            z = min(max((err - err_ref) / max(self.mean_ref, 1e-300), -r.cusum_clip), r.cusum_clip)
+        else:
+            z = 0.0
+        self.evidence = max(0.0, self.evidence + z - r.cusum_drift)
+        return self.streak >= r.divergence_steps or self.evidence >= r.cusum_threshold
 
     def snapshot_due(self) -> bool:
-        return self.accepted % self.rails.snapshot_every == 0 and self.mean_err <= self.mean_ref
+        return (self.accepted % self.rails.snapshot_every == 0 and self.mean_err <= self.mean_ref
+                and self.evidence == 0.0)
 
     def take_snapshot(self, layer: tuple) -> None:
         self.good = tuple(a.copy() for a in layer)
@@ -516,7 +545,7 @@ class _Guard:
     def rolled_back(self) -> tuple:
         """Count a rollback; returns copies of the reference layer's state."""
         self.counters["rolled_back"] += 1
-        self.mean_err, self.streak, self.at_good = self.mean_ref, 0, True
+        self.mean_err, self.streak, self.evidence, self.at_good = self.mean_ref, 0, 0.0, True
         return tuple(a.copy() for a in self.good)
 
 
