@@ -50,8 +50,8 @@ class Probe:
             self.error.append(err_ref)
             return plausible(guard, err_ref)
 
-        def probe_record(guard, err, err_ref):
-            diverged = record(guard, err, err_ref)
+        def probe_record(guard, err, err_ref, err_off):
+            diverged = record(guard, err, err_ref, err_off)
             self.divergence.append(guard.mean_err / max(guard.mean_ref, 1e-300))
             return diverged
 

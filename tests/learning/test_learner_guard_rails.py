@@ -317,24 +317,33 @@ def test_the_paired_evidence_rolls_back_when_the_closed_form_says():
     """A current layer ``r`` times worse than the reference on every transition (constant errors):
     ``z = r - 1`` clipped at ``cusum_clip``, ``S_n = n (z - drift)``, rolled back at the first ``n``
     with ``S_n >= threshold``: ratio 2 -> 40, 3.5 -> 10, 100 -> 4 (clipped at 6), 1.4 (below 1 + drift)
-    never; the mean-ratio rule (factor 4) never fires below ratio 4. No snapshot while ``S > 0``."""
+    never; the mean-ratio rule (factor 4) never fires below ratio 4. The offline layer's CUSUM fires
+    at the same count when the reference is as bad as the current layer and rolls back to the
+    offline layer. No snapshot while ``S > 0`` or ``S_off > 0``."""
     from almpc.learning.online import _Guard
 
     rails = GuardRails()
     for ratio, expected in ((2.0, 40), (100.0, 4), (1.4, None), (3.5, 10)):
         g = _Guard(rails)
         g.reset((np.zeros(2),))
-        fired = next((n for n in range(1, 1001) if g.record(ratio * 1e-3, 1e-3)), None)
+        fired = next((n for n in range(1, 1001) if g.record(ratio * 1e-3, 1e-3, ratio * 1e-3)), None)
         assert fired == expected, ratio
         if expected is None:
             assert g.evidence == 0.0 and g.streak == 0
+        # the same excess over the offline layer while the reference is as bad (a shocked snapshot)
+        g = _Guard(rails)
+        g.reset((np.zeros(2),))
+        targets = [g.record(ratio * 1e-3, ratio * 1e-3, 1e-3) for _ in range(expected or 1000)]
+        assert targets[-1] == ("offline" if expected else "") and not any(targets[:-1]), ratio
     g = _Guard(rails)
     g.reset((np.zeros(2),))
     for _ in range(rails.snapshot_every):  # better than the reference on every transition
-        g.record(0.5e-3, 1e-3)
-    assert g.evidence == 0.0 and g.snapshot_due()
-    g.evidence = 1.0  # pending evidence: mean(e) <= mean(e_ref) alone is no snapshot
-    assert not g.snapshot_due()
+        g.record(0.5e-3, 1e-3, 1e-3)
+    assert g.evidence == g.evidence_off == 0.0 and g.snapshot_due()
+    for name in ("evidence", "evidence_off"):  # pending evidence: mean(e) <= mean(e_ref) is not enough
+        setattr(g, name, 1.0)
+        assert not g.snapshot_due()
+        setattr(g, name, 0.0)
 
 
 @pytest.mark.parametrize("kind", SHOCKABLE)
@@ -381,3 +390,24 @@ def test_no_rollback_on_a_noisy_stream_whose_world_changes(kind):
         learner.observe(x, u, x_next)
     assert learner.counters == dict.fromkeys(LEARNER_COUNTERS, 0)
     assert learner._guard.evidence < GuardRails().cusum_threshold / 4
+
+
+@pytest.mark.parametrize("kind", SHOCKABLE)
+def test_a_shocked_layer_that_became_the_reference_is_rolled_back_to_the_offline_one(kind):
+    """The shocked layer is made the reference (as a snapshot right after the shock can): the paired
+    evidence against the reference sees nothing, the one against the offline layer rolls the layer
+    back to the offline layer within 40 transitions (measured: SGD 27, Kalman 12; this shock is
+    2-4 times the offline layer's error, the learned layer it replaced was better than that); the offline
+    layer is then the reference."""
+    model, stream = noisy_stream(13, 340)
+    learner = make_learner(kind, model)
+    for x, u, x_next in stream[:300]:
+        learner.observe(x, u, x_next)
+    shock(learner, np.random.default_rng(14))
+    g = learner._guard
+    g.take_snapshot((learner._W, learner._b) if kind.startswith("sgd") else (learner._theta, learner._P))
+    rolled_at = next(k for k, (x, u, x_next) in enumerate(stream[300:])
+                     if learner.observe(x, u, x_next) is not None and learner.counters["rolled_back"])
+    assert rolled_at < 40 and learner.counters["rolled_back"] == 1 and g.good_is_offline
+    for a, b in zip(learner.last_layer, model.last_layer, strict=True):
+        np.testing.assert_array_equal(a, b)

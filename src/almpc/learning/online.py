@@ -330,7 +330,7 @@ class GuardRails:
     ``mean(e) > divergence_factor * mean(e_ref)`` on ``divergence_steps`` consecutive accepted
     transitions, or the current layer's prediction is non-finite, the layer goes back to the
     reference layer and the buffer is emptied -> rolled_back. Every ``snapshot_every`` accepted
-    transitions with ``mean(e) <= mean(e_ref)`` and no pending evidence (``S = 0``, below) the
+    transitions with ``mean(e) <= mean(e_ref)`` and no pending evidence (``S = S_off = 0``, below) the
     current layer becomes the reference ("last good") layer. A change of the world (a payload)
     raises ``e`` and ``e_ref`` alike: no rollback.
 
@@ -349,7 +349,15 @@ class GuardRails:
     jump the screening let through (it ends one transition and starts another) cannot roll back
     alone (<= 11); ``cusum_threshold = 20``: at least 4 transitions at the clip (40 ms at 100 Hz:
     a shocked layer flies violent commands from the 5th step on, measured), 40 at twice the
-    reference's error. On the shipped model's ordinary flights ``S`` stays below 5 (docs/faults.md).
+    reference's error. The same CUSUM runs against the *offline* layer's forward error ``e_off``
+    (``S_off``, normalised by the exponential mean of ``e_off``): the offline network is never
+    shocked and never replaced, while the reference can be (a shocked layer that happens to predict
+    its first transitions no worse than the reference passes a snapshot, then flies the vehicle
+    into states the offline layer predicts far better: measured on the circle, docs/faults.md);
+    ``S_off >= cusum_threshold`` rolls the layer back to the offline one, which becomes the
+    reference. A learner that adapts to a changed world predicts better than the offline layer, so
+    ``S_off`` stays 0 there. On the shipped model's ordinary flights ``S`` and ``S_off`` stay below
+    5 (docs/faults.md). Snapshots wait for ``S = S_off = 0``.
 
     Rate after a rollback (learners with a learning rate: SGD): each rollback multiplies the rate
     the learner steps at by ``rollback_lr_factor``, down to ``min_lr_fraction`` of its configured
@@ -472,13 +480,16 @@ class _Guard:
         """``layer``: the learner's state to roll back to (copied), e.g. ``(W, b)`` or ``(theta, P)``."""
         self.counters = dict.fromkeys(LEARNER_COUNTERS, 0)
         self.good = tuple(a.copy() for a in layer)
+        self.offline = tuple(a.copy() for a in layer)  # the offline layer (never replaced)
+        self.good_is_offline = True  # the reference is the offline layer (e_off = e_ref)
         self.offline_finite = all(_finite_pair(a, a) for a in layer)  # False: a broken model file
         self.at_good = True      # the current layer equals the reference layer (skip its 2nd forward)
         self.accepted = 0
         self.scale = 0.0         # exponential mean of e_ref over accepted transitions
-        self.mean_err = self.mean_ref = 0.0
+        self.mean_err = self.mean_ref = self.mean_off = 0.0
         self.streak = 0          # consecutive accepted transitions with mean(e) > factor mean(e_ref)
         self.evidence = 0.0      # CUSUM S of the paired excess (e - e_ref) / mean(e_ref)
+        self.evidence_off = 0.0  # CUSUM S_off of (e - e_off) / mean(e_off)
         self.rate_scale = 1.0    # multiplier of the learning rate, lowered by rollbacks
 
     def screen(self, x_prev, u_prev, x_now, trusted: bool) -> bool:
@@ -504,34 +515,49 @@ class _Guard:
         self.counters["skipped_implausible"] += 1
         return False
 
-    def record(self, err: float, err_ref: float) -> bool:
-        """Update the running means with one accepted transition; True when the learner diverged."""
+    def record(self, err: float, err_ref: float, err_off: float) -> str:
+        """Update the running means and the evidence with one accepted transition (the current,
+        reference and offline layers' forward errors); returns where to roll back to: "" (nowhere),
+        "reference" or "offline" (:class:`GuardRails`, "Divergence", "Paired evidence")."""
         self.accepted += 1
         a = self._a_scale if self.accepted > 1 else 1.0
         self.scale += a * (err_ref - self.scale)
         a = self._a_div if self.accepted > 1 else 1.0
         self.mean_err += a * (err - self.mean_err)
         self.mean_ref += a * (err_ref - self.mean_ref)
+        self.mean_off += a * (err_off - self.mean_off)
         r = self.rails
         if self.mean_err > r.divergence_factor * self.mean_ref:
             self.streak += 1
         else:
             self.streak = 0
-        if err != err_ref:  # (the current layer is the reference one: z = 0, no division)
-            z = min(max((err - err_ref) / max(self.mean_ref, 1e-300), -r.cusum_clip), r.cusum_clip)
-        else:
-            z = 0.0
-        self.evidence = max(0.0, self.evidence + z - r.cusum_drift)
-        return self.streak >= r.divergence_steps or self.evidence >= r.cusum_threshold
+        self.evidence = self._cusum(self.evidence, err, err_ref, self.mean_ref)
+        self.evidence_off = self._cusum(self.evidence_off, err, err_off, self.mean_off)
+        if self.evidence_off >= r.cusum_threshold:
+            return "offline"
+        return "reference" if self.streak >= r.divergence_steps or self.evidence >= r.cusum_threshold else ""
+
+    def _cusum(self, s: float, err: float, err_other: float, mean_other: float) -> float:
+        """One CUSUM step of the paired excess ``(err - err_other) / mean_other`` (clipped)."""
+        r = self.rails
+        if err == err_other:  # (the same layer: z = 0, no division)
+            return max(0.0, s - r.cusum_drift)
+        z = min(max((err - err_other) / max(mean_other, 1e-300), -r.cusum_clip), r.cusum_clip)
+        return max(0.0, s + z - r.cusum_drift)
+
+    def offline_error(self, err_ref: float, predict) -> float:
+        """``e_off``: ``err_ref`` while the reference is the offline layer, else the forward error
+        of ``predict(*self.offline)`` (a callable of the offline state -> forward error)."""
+        return err_ref if self.good_is_offline else predict(*self.offline)
 
     def snapshot_due(self) -> bool:
         return (self.accepted % self.rails.snapshot_every == 0 and self.mean_err <= self.mean_ref
-                and self.evidence == 0.0)
+                and self.evidence == 0.0 and self.evidence_off == 0.0)
 
     def take_snapshot(self, layer: tuple) -> None:
         self.good = tuple(a.copy() for a in layer)
         self.mean_ref = self.mean_err
-        self.at_good = True
+        self.at_good, self.good_is_offline = True, False
 
     def lower_rate(self) -> None:
         """After a rollback: ``rate_scale`` times ``rollback_lr_factor``, not below ``min_lr_fraction``
@@ -542,10 +568,14 @@ class _Guard:
             self.rate_scale = scale
             self.counters["lr_lowered"] += 1
 
-    def rolled_back(self) -> tuple:
-        """Count a rollback; returns copies of the reference layer's state."""
+    def rolled_back(self, to_offline: bool = False) -> tuple:
+        """Count a rollback; returns copies of the reference layer's state (``to_offline``: of the
+        offline layer's, which becomes the reference)."""
         self.counters["rolled_back"] += 1
-        self.mean_err, self.streak, self.evidence, self.at_good = self.mean_ref, 0, 0.0, True
+        if to_offline:
+            self.good, self.good_is_offline, self.mean_ref = self.offline, True, self.mean_off
+        self.mean_err, self.streak, self.at_good = self.mean_ref, 0, True
+        self.evidence = self.evidence_off = 0.0
         return tuple(a.copy() for a in self.good)
 
 
@@ -799,6 +829,8 @@ class SGDLastLayer(_GuardedLearner):
         if not math.isfinite(err):  # finite data, a plausible reference, a non-finite prediction: diverged
             self._roll_back()
             return err
+        err_off = g.offline_error(err_ref, lambda W, b: _transition_error_compiled(
+            x_now, self._output(x_prev, phi, W, b)))
         saved = (self._W, self._b, self._count)  # _learn replaces the arrays (never writes into them)
         slot = self._count % self.batch_size
         rows = (self._phi[slot].copy(), self._target[slot].copy())
@@ -809,16 +841,18 @@ class SGDLastLayer(_GuardedLearner):
             g.counters["rejected_update"] += 1
             return err
         g.at_good = False
-        if g.record(err, err_ref):
-            self._roll_back()
+        target = g.record(err, err_ref, err_off)
+        if target:
+            self._roll_back(target == "offline")
         elif g.snapshot_due():
             g.take_snapshot((self._W, self._b))
         return err
 
-    def _roll_back(self) -> None:
-        """Back to the guard's reference layer with an empty buffer (its data drove the divergence),
-        at a lower rate (:class:`GuardRails`, "Rate after a rollback")."""
-        self._W, self._b = self._guard.rolled_back()
+    def _roll_back(self, to_offline: bool = False) -> None:
+        """Back to the guard's reference layer (``to_offline``: the offline layer) with an empty
+        buffer (its data drove the divergence), at a lower rate (:class:`GuardRails`, "Rate after a
+        rollback")."""
+        self._W, self._b = self._guard.rolled_back(to_offline)
         self._guard.lower_rate()
         self._count = 0
 
@@ -849,20 +883,23 @@ class _PosteriorLastLayer(_GuardedLearner):
         if not math.isfinite(err):
             self._roll_back()
             return err
+        err_off = g.offline_error(err_ref, lambda theta0, _: _transition_error_compiled(
+            x_now, self._output(x_prev, phi, theta0[:, :-1], theta0[:, -1])))
         theta, P = self._update(x_prev, x_now, phi, u_prev)
         if not _finite_pair(theta, P):
             g.counters["rejected_update"] += 1
             return err
         self._theta, self._P = theta, P
         g.at_good = False
-        if g.record(err, err_ref):
-            self._roll_back()
+        target = g.record(err, err_ref, err_off)
+        if target:
+            self._roll_back(target == "offline")
         elif g.snapshot_due():
             g.take_snapshot((self._theta, self._P))
         return err
 
-    def _roll_back(self) -> None:
-        self._theta, self._P = self._guard.rolled_back()
+    def _roll_back(self, to_offline: bool = False) -> None:
+        self._theta, self._P = self._guard.rolled_back(to_offline)
 
 
 class RLSLastLayer(_PosteriorLastLayer):
