@@ -356,8 +356,9 @@ class GuardRails:
     into states the offline layer predicts far better: measured on the circle, docs/faults.md);
     ``S_off >= cusum_threshold`` rolls the layer back to the offline one, which becomes the
     reference. A learner that adapts to a changed world predicts better than the offline layer, so
-    ``S_off`` stays 0 there. On the shipped model's ordinary flights ``S`` and ``S_off`` stay below
-    5 (docs/faults.md). Snapshots wait for ``S = S_off = 0``.
+    ``S_off`` stays 0 there. On the shipped model's ordinary flights (payload, mass growth, the
+    lemniscate; SGD and Kalman, 2 seeds) the largest ``S`` was 8.2 and ``S_off`` 4.4 (docs/faults.md).
+    Snapshots wait for ``S = S_off = 0``.
 
     Rate after a rollback (learners with a learning rate: SGD): each rollback multiplies the rate
     the learner steps at by ``rollback_lr_factor``, down to ``min_lr_fraction`` of its configured
