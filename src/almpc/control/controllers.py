@@ -89,7 +89,7 @@ without online learning, where no transition is offered to the learner).
   was passed with ``trusted=False`` (the loop's one-step prediction in place of a rejected estimate);
 * ``learner_rejected_update``: learner updates discarded because the new last layer would be non-finite;
 * ``learner_rolled_back``: times the last layer was reset to the last good layer because the
-  learner's forward error diverged from the reference layer's;
+  learner's forward error diverged from the reference layer's (or to the offline layer: from its);
 * ``learner_lr_lowered``: rollbacks after which the SGD learner steps at a lower rate (halved each
   time, down to 1/100 of ``lr``; GuardRails, "Rate after a rollback");
 * ``learner_lr_capped``: SGD steps taken at the stability cap instead of the larger rate

@@ -299,7 +299,8 @@ LEARNER_COUNTERS = ("skipped_nonfinite", "skipped_implausible", "skipped_untrust
 * ``rejected_update``: updates computed but not applied because the new last layer would hold a
   non-finite value (the transition is dropped from the buffer too);
 * ``rolled_back``: times the last layer was reset to the last good layer because the forward error
-  diverged (or the current layer's prediction became non-finite);
+  diverged (or the current layer's prediction became non-finite), or to the offline layer because
+  the current one predicted worse than it (:class:`GuardRails`, "Paired evidence");
 * ``lr_lowered``: rollbacks after which a learner with a learning rate (SGD) steps at a lower one
   (:class:`GuardRails`' ``rollback_lr_factor``, down to ``min_lr_fraction``);
 * ``lr_capped``: SGD steps taken at the stability cap instead of the (larger) rate
