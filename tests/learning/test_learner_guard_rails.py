@@ -331,7 +331,7 @@ def test_the_paired_evidence_rolls_back_when_the_closed_form_says():
         if expected is None:
             assert g.evidence == 0.0 and g.streak == 0
         # the same excess over the offline layer while the reference is as bad (a shocked snapshot)
-        g = _Guard(rails)
+        g = _Guard(GuardRails(cusum_offline=True))
         g.reset((np.zeros(2),))
         targets = [g.record(ratio * 1e-3, ratio * 1e-3, 1e-3) for _ in range(expected or 1000)]
         assert targets[-1] == ("offline" if expected else "") and not any(targets[:-1]), ratio
@@ -394,18 +394,26 @@ def test_no_rollback_on_a_noisy_stream_whose_world_changes(kind):
 
 @pytest.mark.parametrize("kind", SHOCKABLE)
 def test_a_shocked_layer_that_became_the_reference_is_rolled_back_to_the_offline_one(kind):
-    """The shocked layer is made the reference (as a snapshot right after the shock can): the paired
+    """With ``cusum_offline``: the shocked layer is made the reference (as a snapshot right after the
+    shock can): the paired
     evidence against the reference sees nothing, the one against the offline layer rolls the layer
     back to the offline layer within 40 transitions (measured: SGD 27, Kalman 12; this shock is
     2-4 times the offline layer's error, the learned layer it replaced was better than that); the offline
     layer is then the reference."""
     model, stream = noisy_stream(13, 340)
-    learner = make_learner(kind, model)
+    learner = make_learner(kind, model, guard=GuardRails(cusum_offline=True))
+    default = make_learner(kind, model)  # (cusum_offline off by default: no roll-back here)
     for x, u, x_next in stream[:300]:
         learner.observe(x, u, x_next)
-    shock(learner, np.random.default_rng(14))
+    for x, u, x_next in stream[:300]:
+        default.observe(x, u, x_next)
+    for lrn in (learner, default):
+        shock(lrn, np.random.default_rng(14))
+        lrn._guard.take_snapshot((lrn._W, lrn._b) if kind.startswith("sgd") else (lrn._theta, lrn._P))
+    for x, u, x_next in stream[300:]:
+        default.observe(x, u, x_next)
+    assert default.counters["rolled_back"] == 0
     g = learner._guard
-    g.take_snapshot((learner._W, learner._b) if kind.startswith("sgd") else (learner._theta, learner._P))
     rolled_at = next(k for k, (x, u, x_next) in enumerate(stream[300:])
                      if learner.observe(x, u, x_next) is not None and learner.counters["rolled_back"])
     assert rolled_at < 40 and learner.counters["rolled_back"] == 1 and g.good_is_offline

@@ -350,7 +350,8 @@ class GuardRails:
     jump the screening let through (it ends one transition and starts another) cannot roll back
     alone (<= 11); ``cusum_threshold = 20``: at least 4 transitions at the clip (40 ms at 100 Hz:
     a shocked layer flies violent commands from the 5th step on, measured), 40 at twice the
-    reference's error. The same CUSUM runs against the *offline* layer's forward error ``e_off``
+    reference's error. With ``cusum_offline = True`` (off by default, measured below) the same CUSUM
+    runs against the *offline* layer's forward error ``e_off``
     (``S_off``, normalised by the exponential mean of ``e_off``): the offline network is never
     shocked and never replaced, while the reference can be (a shocked layer that happens to predict
     its first transitions no worse than the reference passes a snapshot, then flies the vehicle
@@ -359,7 +360,12 @@ class GuardRails:
     reference. A learner that adapts to a changed world predicts better than the offline layer, so
     ``S_off`` stays 0 there. On the shipped model's ordinary flights (payload, mass growth, the
     lemniscate; SGD and Kalman, 2 seeds) the largest ``S`` was 8.2 and ``S_off`` 4.4 (docs/faults.md).
-    Snapshots wait for ``S = S_off = 0``.
+    Snapshots wait for ``S = S_off = 0``. Why ``cusum_offline`` is off: it rolls back every shock
+    (24 of 24 fault-table flights, the reference-only rule 20), but in the 30-minute soak (SGD, Warped
+    Ellipse, 89 faults) it rolled back 30 times (the reference-only rule 15, one per shock plus a few
+    after ``lr_shock``), also in minutes with only estimate faults, the rate fell to its floor and
+    the position RMSE per minute rose from 0.08-0.11 m to 0.11-0.21 m (docs/faults.md): a learned
+    layer that is better than the offline one on the loop is worse in the states a fault leaves.
 
     Rate after a rollback (learners with a learning rate: SGD): each rollback multiplies the rate
     the learner steps at by ``rollback_lr_factor``, down to ``min_lr_fraction`` of its configured
@@ -401,6 +407,7 @@ class GuardRails:
     cusum_drift: float = 0.5
     cusum_clip: float = 6.0
     cusum_threshold: float = 20.0
+    cusum_offline: bool = False
     rollback_lr_factor: float = 0.5
     min_lr_fraction: float = 0.01
     stable_step: float | None = 0.1
@@ -527,16 +534,18 @@ class _Guard:
         a = self._a_div if self.accepted > 1 else 1.0
         self.mean_err += a * (err - self.mean_err)
         self.mean_ref += a * (err_ref - self.mean_ref)
-        self.mean_off += a * (err_off - self.mean_off)
         r = self.rails
+        if r.cusum_offline:
+            self.mean_off += a * (err_off - self.mean_off)
         if self.mean_err > r.divergence_factor * self.mean_ref:
             self.streak += 1
         else:
             self.streak = 0
         self.evidence = self._cusum(self.evidence, err, err_ref, self.mean_ref)
-        self.evidence_off = self._cusum(self.evidence_off, err, err_off, self.mean_off)
-        if self.evidence_off >= r.cusum_threshold:
-            return "offline"
+        if r.cusum_offline:
+            self.evidence_off = self._cusum(self.evidence_off, err, err_off, self.mean_off)
+            if self.evidence_off >= r.cusum_threshold:
+                return "offline"
         return "reference" if self.streak >= r.divergence_steps or self.evidence >= r.cusum_threshold else ""
 
     def _cusum(self, s: float, err: float, err_other: float, mean_other: float) -> float:
@@ -549,7 +558,10 @@ class _Guard:
 
     def offline_error(self, err_ref: float, predict) -> float:
         """``e_off``: ``err_ref`` while the reference is the offline layer, else the forward error
-        of ``predict(*self.offline)`` (a callable of the offline state -> forward error)."""
+        of ``predict(*self.offline)`` (a callable of the offline state -> forward error); NaN
+        (not computed) without ``cusum_offline``."""
+        if not self.rails.cusum_offline:
+            return math.nan
         return err_ref if self.good_is_offline else predict(*self.offline)
 
     def snapshot_due(self) -> bool:
