@@ -359,7 +359,8 @@ class GuardRails:
     ``S_off >= cusum_threshold`` rolls the layer back to the offline one, which becomes the
     reference. A learner that adapts to a changed world predicts better than the offline layer, so
     ``S_off`` stays 0 there. On the shipped model's ordinary flights (payload, mass growth, the
-    lemniscate; SGD and Kalman, 2 seeds) the largest ``S`` was 8.2 and ``S_off`` 4.4 (docs/faults.md).
+    lemniscate; SGD and Kalman, 2 seeds) the largest ``S`` was 8.2 (SGD, lemniscate) and ``S_off``
+    4.4 (docs/faults.md).
     Snapshots wait for ``S = S_off = 0``. Why ``cusum_offline`` is off: it rolls back every shock
     (24 of 24 fault-table flights, the reference-only rule 20), but in the 30-minute soak (SGD, Warped
     Ellipse, 89 faults) it rolled back 30 times (the reference-only rule 15, one per shock plus a few
