@@ -844,8 +844,8 @@ class SGDLastLayer(_GuardedLearner):
         if not math.isfinite(err):  # finite data, a plausible reference, a non-finite prediction: diverged
             self._roll_back()
             return err
-        err_off = g.offline_error(err_ref, lambda W, b: _transition_error_compiled(
-            x_now, self._output(x_prev, phi, W, b)))
+        err_off = math.nan if not g.rails.cusum_offline else g.offline_error(
+            err_ref, lambda W, b: _transition_error_compiled(x_now, self._output(x_prev, phi, W, b)))
         saved = (self._W, self._b, self._count)  # _learn replaces the arrays (never writes into them)
         slot = self._count % self.batch_size
         rows = (self._phi[slot].copy(), self._target[slot].copy())
@@ -898,8 +898,9 @@ class _PosteriorLastLayer(_GuardedLearner):
         if not math.isfinite(err):
             self._roll_back()
             return err
-        err_off = g.offline_error(err_ref, lambda theta0, _: _transition_error_compiled(
-            x_now, self._output(x_prev, phi, theta0[:, :-1], theta0[:, -1])))
+        err_off = math.nan if not g.rails.cusum_offline else g.offline_error(
+            err_ref, lambda theta0, _: _transition_error_compiled(
+                x_now, self._output(x_prev, phi, theta0[:, :-1], theta0[:, -1])))
         theta, P = self._update(x_prev, x_now, phi, u_prev)
         if not _finite_pair(theta, P):
             g.counters["rejected_update"] += 1
