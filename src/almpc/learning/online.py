@@ -303,7 +303,8 @@ LEARNER_COUNTERS = ("skipped_nonfinite", "skipped_implausible", "skipped_untrust
 * ``rejected_update``: updates computed but not applied because the new last layer would hold a
   non-finite value (the transition is dropped from the buffer too);
 * ``rolled_back``: times the last layer was reset to the last good layer because the forward error
-  diverged (or the current layer's prediction became non-finite);
+  diverged (or the current layer's prediction became non-finite), or to the offline layer because
+  the current one predicted worse than it (:class:`GuardRails`, "Paired evidence");
 * ``lr_lowered``: rollbacks after which a learner with a learning rate (SGD) steps at a lower one
   (:class:`GuardRails`' ``rollback_lr_factor``, down to ``min_lr_fraction``);
 * ``lr_capped``: SGD steps taken at the stability cap instead of the (larger) rate
@@ -337,8 +338,42 @@ class GuardRails:
     ``mean(e) > divergence_factor * mean(e_ref)`` on ``divergence_steps`` consecutive accepted
     transitions, or the current layer's prediction is non-finite, the layer goes back to the
     reference layer and the buffer is emptied -> rolled_back. Every ``snapshot_every`` accepted
-    transitions with ``mean(e) <= mean(e_ref)`` the current layer becomes the reference ("last
-    good") layer. A change of the world (a payload) raises ``e`` and ``e_ref`` alike: no rollback.
+    transitions with ``mean(e) <= mean(e_ref)`` and no pending evidence (``S = S_off = 0``, below) the
+    current layer becomes the reference ("last good") layer. A change of the world (a payload)
+    raises ``e`` and ``e_ref`` alike: no rollback.
+
+    Paired evidence (a CUSUM on the same transitions): both layers predict the same transition, so
+    ``e - e_ref`` holds no part of the error both share (the estimate's noise, the input varying
+    inside one model step, a state the network knows badly); the ratio of the means above does, and
+    a shocked layer that flies the vehicle into such states keeps ``mean(e) / mean(e_ref)`` near 2
+    (measured: docs/faults.md) while it is wrong on every transition. Per accepted transition
+    ``z = clip((e - e_ref) / mean(e_ref), -cusum_clip, cusum_clip)`` (the excess in units of the
+    reference's mean error: for Gaussian residuals the log-likelihood ratio of "the reference is
+    right" over "the current layer is right" is ``(e - e_ref) / (2 sigma^2)``, this up to the
+    constant ``2 sigma^2 / mean(e_ref)``), ``S <- max(0, S + z - cusum_drift)``; ``S >=
+    cusum_threshold`` rolls back as above. ``cusum_drift = 0.5``: a current layer up to 1.5 times
+    worse than the reference on each transition gathers no evidence (SGD noise, a Kalman layer
+    chasing a swinging payload); ``cusum_clip = 6``: one transition adds at most 5.5, so an estimate
+    jump the screening let through (it ends one transition and starts another) cannot roll back
+    alone (<= 11); ``cusum_threshold = 20``: at least 4 transitions at the clip (40 ms at 100 Hz:
+    a shocked layer flies violent commands from the 5th step on, measured), 40 at twice the
+    reference's error. With ``cusum_offline = True`` (off by default, measured below) the same CUSUM
+    runs against the *offline* layer's forward error ``e_off``
+    (``S_off``, normalised by the exponential mean of ``e_off``): the offline network is never
+    shocked and never replaced, while the reference can be (a shocked layer that happens to predict
+    its first transitions no worse than the reference passes a snapshot, then flies the vehicle
+    into states the offline layer predicts far better: measured on the circle, docs/faults.md);
+    ``S_off >= cusum_threshold`` rolls the layer back to the offline one, which becomes the
+    reference. A learner that adapts to a changed world predicts better than the offline layer, so
+    ``S_off`` stays 0 there. On the shipped model's ordinary flights (payload, mass growth, the
+    lemniscate; SGD and Kalman, 2 seeds) the largest ``S`` was 8.2 (SGD, lemniscate) and ``S_off``
+    4.4 (docs/faults.md).
+    Snapshots wait for ``S = S_off = 0``. Why ``cusum_offline`` is off: it rolls back every shock
+    (24 of 24 fault-table flights, the reference-only rule 20), but in the 30-minute soak (SGD, Warped
+    Ellipse, 89 faults) it rolled back 30 times (the reference-only rule 15, one per shock plus a few
+    after ``lr_shock``), also in minutes with only estimate faults, the rate fell to its floor and
+    the position RMSE per minute rose from 0.08-0.11 m to 0.11-0.21 m (docs/faults.md): a learned
+    layer that is better than the offline one on the loop is worse in the states a fault leaves.
 
     Rate after a rollback (learners with a learning rate: SGD): each rollback multiplies the rate
     the learner steps at by ``rollback_lr_factor``, down to ``min_lr_fraction`` of its configured
@@ -377,6 +412,10 @@ class GuardRails:
     divergence_window: int = 20
     divergence_steps: int = 50
     snapshot_every: int = 50
+    cusum_drift: float = 0.5
+    cusum_clip: float = 6.0
+    cusum_threshold: float = 20.0
+    cusum_offline: bool = False
     rollback_lr_factor: float = 0.5
     min_lr_fraction: float = 0.01
     stable_step: float | None = 0.1
@@ -390,7 +429,7 @@ class GuardRails:
             raise ValueError(f"GuardRails.stable_step: expected a finite value > 0 or None (off), "
                              f"got {self.stable_step!r}")
         for name in ("quaternion_tolerance", "max_forward_error", "outlier_factor", "min_outlier_error",
-                     "divergence_factor"):
+                     "divergence_factor", "cusum_drift", "cusum_clip", "cusum_threshold"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"GuardRails.{name}: expected a finite value > 0, got {value!r}")
@@ -458,12 +497,16 @@ class _Guard:
         """``layer``: the learner's state to roll back to (copied), e.g. ``(W, b)`` or ``(theta, P)``."""
         self.counters = dict.fromkeys(LEARNER_COUNTERS, 0)
         self.good = tuple(a.copy() for a in layer)
+        self.offline = tuple(a.copy() for a in layer)  # the offline layer (never replaced)
+        self.good_is_offline = True  # the reference is the offline layer (e_off = e_ref)
         self.offline_finite = all(_finite_pair(a, a) for a in layer)  # False: a broken model file
         self.at_good = True      # the current layer equals the reference layer (skip its 2nd forward)
         self.accepted = 0
         self.scale = 0.0         # exponential mean of e_ref over accepted transitions
-        self.mean_err = self.mean_ref = 0.0
+        self.mean_err = self.mean_ref = self.mean_off = 0.0
         self.streak = 0          # consecutive accepted transitions with mean(e) > factor mean(e_ref)
+        self.evidence = 0.0      # CUSUM S of the paired excess (e - e_ref) / mean(e_ref)
+        self.evidence_off = 0.0  # CUSUM S_off of (e - e_off) / mean(e_off)
         self.rate_scale = 1.0    # multiplier of the learning rate, lowered by rollbacks
 
     def screen(self, x_prev, u_prev, x_now, trusted: bool) -> bool:
@@ -489,27 +532,54 @@ class _Guard:
         self.counters["skipped_implausible"] += 1
         return False
 
-    def record(self, err: float, err_ref: float) -> bool:
-        """Update the running means with one accepted transition; True when the learner diverged."""
+    def record(self, err: float, err_ref: float, err_off: float) -> str:
+        """Update the running means and the evidence with one accepted transition (the current,
+        reference and offline layers' forward errors); returns where to roll back to: "" (nowhere),
+        "reference" or "offline" (:class:`GuardRails`, "Divergence", "Paired evidence")."""
         self.accepted += 1
         a = self._a_scale if self.accepted > 1 else 1.0
         self.scale += a * (err_ref - self.scale)
         a = self._a_div if self.accepted > 1 else 1.0
         self.mean_err += a * (err - self.mean_err)
         self.mean_ref += a * (err_ref - self.mean_ref)
-        if self.mean_err > self.rails.divergence_factor * self.mean_ref:
+        r = self.rails
+        if r.cusum_offline:
+            self.mean_off += a * (err_off - self.mean_off)
+        if self.mean_err > r.divergence_factor * self.mean_ref:
             self.streak += 1
         else:
             self.streak = 0
-        return self.streak >= self.rails.divergence_steps
+        self.evidence = self._cusum(self.evidence, err, err_ref, self.mean_ref)
+        if r.cusum_offline:
+            self.evidence_off = self._cusum(self.evidence_off, err, err_off, self.mean_off)
+            if self.evidence_off >= r.cusum_threshold:
+                return "offline"
+        return "reference" if self.streak >= r.divergence_steps or self.evidence >= r.cusum_threshold else ""
+
+    def _cusum(self, s: float, err: float, err_other: float, mean_other: float) -> float:
+        """One CUSUM step of the paired excess ``(err - err_other) / mean_other`` (clipped)."""
+        r = self.rails
+        if err == err_other:  # (the same layer: z = 0, no division)
+            return max(0.0, s - r.cusum_drift)
+        z = min(max((err - err_other) / max(mean_other, 1e-300), -r.cusum_clip), r.cusum_clip)
+        return max(0.0, s + z - r.cusum_drift)
+
+    def offline_error(self, err_ref: float, predict) -> float:
+        """``e_off``: ``err_ref`` while the reference is the offline layer, else the forward error
+        of ``predict(*self.offline)`` (a callable of the offline state -> forward error); NaN
+        (not computed) without ``cusum_offline``."""
+        if not self.rails.cusum_offline:
+            return math.nan
+        return err_ref if self.good_is_offline else predict(*self.offline)
 
     def snapshot_due(self) -> bool:
-        return self.accepted % self.rails.snapshot_every == 0 and self.mean_err <= self.mean_ref
+        return (self.accepted % self.rails.snapshot_every == 0 and self.mean_err <= self.mean_ref
+                and self.evidence == 0.0 and self.evidence_off == 0.0)
 
     def take_snapshot(self, layer: tuple) -> None:
         self.good = tuple(a.copy() for a in layer)
         self.mean_ref = self.mean_err
-        self.at_good = True
+        self.at_good, self.good_is_offline = True, False
 
     def lower_rate(self) -> None:
         """After a rollback: ``rate_scale`` times ``rollback_lr_factor``, not below ``min_lr_fraction``
@@ -520,10 +590,14 @@ class _Guard:
             self.rate_scale = scale
             self.counters["lr_lowered"] += 1
 
-    def rolled_back(self) -> tuple:
-        """Count a rollback; returns copies of the reference layer's state."""
+    def rolled_back(self, to_offline: bool = False) -> tuple:
+        """Count a rollback; returns copies of the reference layer's state (``to_offline``: of the
+        offline layer's, which becomes the reference)."""
         self.counters["rolled_back"] += 1
+        if to_offline:
+            self.good, self.good_is_offline, self.mean_ref = self.offline, True, self.mean_off
         self.mean_err, self.streak, self.at_good = self.mean_ref, 0, True
+        self.evidence = self.evidence_off = 0.0
         return tuple(a.copy() for a in self.good)
 
 
@@ -777,6 +851,8 @@ class SGDLastLayer(_GuardedLearner):
         if not math.isfinite(err):  # finite data, a plausible reference, a non-finite prediction: diverged
             self._roll_back()
             return err
+        err_off = math.nan if not g.rails.cusum_offline else g.offline_error(
+            err_ref, lambda W, b: _transition_error_compiled(x_now, self._output(x_prev, phi, W, b)))
         saved = (self._W, self._b, self._count)  # _learn replaces the arrays (never writes into them)
         slot = self._count % self.batch_size
         rows = (self._phi[slot].copy(), self._target[slot].copy())
@@ -787,16 +863,18 @@ class SGDLastLayer(_GuardedLearner):
             g.counters["rejected_update"] += 1
             return err
         g.at_good = False
-        if g.record(err, err_ref):
-            self._roll_back()
+        target = g.record(err, err_ref, err_off)
+        if target:
+            self._roll_back(target == "offline")
         elif g.snapshot_due():
             g.take_snapshot((self._W, self._b))
         return err
 
-    def _roll_back(self) -> None:
-        """Back to the guard's reference layer with an empty buffer (its data drove the divergence),
-        at a lower rate (:class:`GuardRails`, "Rate after a rollback")."""
-        self._W, self._b = self._guard.rolled_back()
+    def _roll_back(self, to_offline: bool = False) -> None:
+        """Back to the guard's reference layer (``to_offline``: the offline layer) with an empty
+        buffer (its data drove the divergence), at a lower rate (:class:`GuardRails`, "Rate after a
+        rollback")."""
+        self._W, self._b = self._guard.rolled_back(to_offline)
         self._guard.lower_rate()
         self._count = 0
 
@@ -827,20 +905,24 @@ class _PosteriorLastLayer(_GuardedLearner):
         if not math.isfinite(err):
             self._roll_back()
             return err
+        err_off = math.nan if not g.rails.cusum_offline else g.offline_error(
+            err_ref, lambda theta0, _: _transition_error_compiled(
+                x_now, self._output(x_prev, phi, theta0[:, :-1], theta0[:, -1])))
         theta, P = self._update(x_prev, x_now, phi, u_prev)
         if not _finite_pair(theta, P):
             g.counters["rejected_update"] += 1
             return err
         self._theta, self._P = theta, P
         g.at_good = False
-        if g.record(err, err_ref):
-            self._roll_back()
+        target = g.record(err, err_ref, err_off)
+        if target:
+            self._roll_back(target == "offline")
         elif g.snapshot_due():
             g.take_snapshot((self._theta, self._P))
         return err
 
-    def _roll_back(self) -> None:
-        self._theta, self._P = self._guard.rolled_back()
+    def _roll_back(self, to_offline: bool = False) -> None:
+        self._theta, self._P = self._guard.rolled_back(to_offline)
 
 
 class RLSLastLayer(_PosteriorLastLayer):
