@@ -46,6 +46,7 @@ from types import MappingProxyType
 import numpy as np
 
 from almpc.control.mpc.controller import MPC_COUNTERS
+from almpc.control.mpc.dynamics import INPUT_PRIORS
 from almpc.control.weighting import UncertaintyWeighting, uncertainty_weights
 from almpc.learning.online import (
     GAIN_LOCKS,
@@ -203,6 +204,12 @@ class ActiveLearningOptions:
             layer (almpc.learning.online.GuardRails, defaults). False: the paper's raw learner,
             bit-identical to the code before guard rails (tested), and ``step``'s ``trusted`` is
             ignored. The solver's non-finite-input check is always on (it changes nothing finite).
+        input_prior: the MPC's input path (beyond the paper): "rigid_body" plans with
+            almpc.control.mpc.InputPriorDynamics (the network sees the collective thrust within its
+            training band, the rigid body gives the torques and the thrust beyond the band), "none"
+            the network alone, "auto" (default) "rigid_body" for a model trained on real logs
+            through an input map (``model.input_map``: the shipped Crazyflie model), else "none"
+            (the paper250 models). docs/models.md, "The input path of a model trained on real logs".
     """
 
     N: int = 20
@@ -244,6 +251,7 @@ class ActiveLearningOptions:
     fixed_state_weights: tuple | None = None
     gain_lock: str = "none"
     guard_rails: bool = True
+    input_prior: str = "auto"
 
     def __post_init__(self):
         if not isinstance(self.guard_rails, bool | np.bool_):
@@ -272,6 +280,8 @@ class ActiveLearningOptions:
                                  f"attitude [rad], w [rad/s]), got {self.kalman_noise_std}")
             object.__setattr__(self, "kalman_noise_std", tuple(float(v) for v in noise))
         _check_kalman_options(self)
+        if self.input_prior not in ("auto", *INPUT_PRIORS):
+            raise ValueError(f"input_prior: expected 'auto' or one of {INPUT_PRIORS}, got {self.input_prior!r}")
         if self.gain_lock not in GAIN_LOCKS or (self.gain_lock != "none" and self.learner != "sgd"):
             raise ValueError(f"gain_lock: expected one of {GAIN_LOCKS}, and 'none' unless learner='sgd'; "
                              f"got {self.gain_lock!r} with learner={self.learner!r}")
@@ -289,6 +299,14 @@ class ActiveLearningOptions:
 
     def replace(self, **changes) -> ActiveLearningOptions:
         return dataclasses.replace(self, **changes)
+
+
+def resolve_input_prior(input_prior: str, model) -> str:
+    """``"none"`` or ``"rigid_body"`` for ``ActiveLearningOptions.input_prior`` and ``model``: "auto" is
+    "rigid_body" for a model trained through an input map (real PWM logs), else "none"."""
+    if input_prior != "auto":
+        return input_prior
+    return "none" if getattr(model, "input_map", None) is None else "rigid_body"
 
 
 def _positive(value) -> bool:
@@ -412,7 +430,7 @@ class ActiveLearningMPC:
     def __init__(self, vehicle: Vehicle, ref, model: DiscreteTimeMLP, *, uncertainty_aware: bool,
                  online_learning: bool, options: ActiveLearningOptions | None = None,
                  control_dt: float = 0.01, name: str = ""):
-        from almpc.control.mpc import LearnedDynamics, MPCConfig, MPCController, MPCSolver
+        from almpc.control.mpc import InputPriorDynamics, LearnedDynamics, MPCConfig, MPCController, MPCSolver
 
         self.options = ActiveLearningOptions() if options is None else options
         ratio = model.dt / control_dt
@@ -425,7 +443,11 @@ class ActiveLearningMPC:
         opt = self.options
         self.config = MPCConfig.for_vehicle(vehicle, N=opt.N, horizon=opt.horizon,
                                             **_fixed_weight_fields(opt, uncertainty_aware))
-        self.solver = MPCSolver(self.config, LearnedDynamics(model))
+        self.input_prior = resolve_input_prior(opt.input_prior, model)
+        dynamics = LearnedDynamics(model)
+        if self.input_prior == "rigid_body":
+            dynamics = InputPriorDynamics(dynamics, vehicle)
+        self.solver = MPCSolver(self.config, dynamics)
         self.ut = UnscentedTransform(opt.alpha, opt.kappa, opt.beta)
         # compiled UT and one-point forward pass (same results as the numpy reference to round-off)
         self.fast = FastModelUT(model, self.ut) if opt.compiled else None

@@ -9,8 +9,8 @@ See docs/mpc.md for the formulation, the design decisions and the measured timin
 
 from .config import MPCConfig
 from .controller import MPCController
-from .dynamics import CasadiDynamics, Dynamics, LearnedDynamics, NominalDynamics
+from .dynamics import CasadiDynamics, Dynamics, InputPriorDynamics, LearnedDynamics, NominalDynamics
 from .solver import MPCResult, MPCSolver, SolveStatus
 
 __all__ = ["MPCConfig", "MPCSolver", "MPCResult", "SolveStatus", "Dynamics", "NominalDynamics",
-           "LearnedDynamics", "CasadiDynamics", "MPCController"]
+           "LearnedDynamics", "InputPriorDynamics", "CasadiDynamics", "MPCController"]

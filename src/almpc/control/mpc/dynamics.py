@@ -305,6 +305,132 @@ class LearnedDynamics:
         return mlp_symbolic.step_function(self.model, last_layer_as_parameter=True)
 
 
+# --- the learned network with the rigid body's input path outside what the data excite ----------
+INPUT_PRIORS = ("none", "rigid_body")
+
+
+def _thrust_axis(q: np.ndarray):
+    """Body z in the world ``r3 (M, 3)`` of (not necessarily unit) quaternions ``q (M, 4)`` and
+    ``d r3 / d q (M, 3, 4)`` (``R = Q(q)/||q||^2`` as :func:`nominal_jacobians`)."""
+    qw, qx, qy, qz = q.T
+    n2 = np.einsum("mi,mi->m", q, q)
+    num = np.stack([2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), qw**2 - qx**2 - qy**2 + qz**2], -1)
+    dnum = 2.0 * np.stack([np.stack([qy, qz, qw, qx], -1),
+                           np.stack([-qx, -qw, qz, qy], -1),
+                           np.stack([qw, -qx, -qy, qz], -1)], axis=1)
+    r3 = num / n2[:, None]
+    dr3 = dnum / n2[:, None, None] - (2.0 / n2**2)[:, None, None] * num[:, :, None] * q[:, None, :]
+    return r3, dr3
+
+
+class InputPriorDynamics:
+    """A learned model whose response to the input comes from the rigid body where the data cannot tell.
+
+    On logs flown with an onboard rate loop (the NanoBench Crazyflie flights) the differential
+    thrusts barely vary and lead the rates they cause by tens of ms, so the network's body-rate
+    response to them is 2-20 % of the rigid body's (docs/results_prediction.md); and the collective
+    thrust varies by a few mN around hover, so outside that band the network extrapolates (at
+    +30 % mass the learned ``dv_z/dt`` is 5 m/s^2 off and ``dv_z'/dv_z`` unstable). Here the network
+    sees only the collective thrust, clipped to its training band, and the rigid body adds the rest:
+
+        c    = mean(u),  c_bar = clip(c, c_lo, c_hi),  u_bar = c_bar 1      (c_lo, c_hi: mean -+ k std
+                                                                             of the training inputs)
+        x'   = net(x, u_bar)                                                 (the wrapped LearnedDynamics)
+        v'  += dt / m  R(q) e_z  sum(u - u_bar)                              thrust beyond the band [N]
+        w'  += dt J^-1 tau(u - u_bar)                                         the torques, per the allocation
+        p'  += dt/2 (that v' term) for a trapezoid model
+
+    ``m``, ``J`` and the allocation are the vehicle's nominal (identified) ones. Inside the band the
+    collective response is the network's (the data identify it); the torque path is always the
+    rigid body's. The online learner and the unscented transform keep the network with the applied
+    input: this changes the MPC's plan only.
+
+    Args:
+        learned: the wrapped :class:`LearnedDynamics`.
+        vehicle: nominal parameters (mass [kg], inertia [kg m^2], allocation).
+        band_std: ``k`` [training stds], > 0.
+    """
+
+    def __init__(self, learned: LearnedDynamics, vehicle: Vehicle, band_std: float = 2.0):
+        if not isinstance(learned, LearnedDynamics):
+            raise ValueError(f"InputPriorDynamics.learned: expected a LearnedDynamics, got {type(learned).__name__}")
+        if not (np.isfinite(band_std) and band_std > 0):
+            raise ValueError(f"InputPriorDynamics.band_std: expected > 0 training stds, got {band_std}")
+        self.learned, self.model, self.dt, self.vehicle = learned, learned.model, learned.dt, vehicle
+        mean, std = self.model.input_mean[10:14], self.model.input_std[10:14]
+        # std of the mean of the four thrusts <= mean of their stds: the band is not narrower than the data's
+        self.band = (float(mean.mean() - band_std * std.mean()), float(mean.mean() + band_std * std.mean()))
+        alloc = vehicle.allocation_matrix
+        self._Bw = self.dt * alloc[1:4] / vehicle.inertia[:, None]  # (3, 4) rad/s per N over one step
+        self._kv = self.dt / vehicle.mass  # m/s per N over one step
+        self._trapezoid = self.model.position_update == "trapezoid"
+
+    def default_params(self):
+        return self.learned.default_params()
+
+    def check_last_layer(self, params):
+        return self.learned.check_last_layer(params)
+
+    def _split(self, U):
+        U = np.asarray(U, float)
+        c = U.mean(axis=1)
+        c_bar = np.clip(c, *self.band)
+        inside = ((c > self.band[0]) & (c < self.band[1])).astype(float)
+        return U, np.repeat(c_bar[:, None], 4, axis=1), inside
+
+    def step(self, X, U, params=None) -> np.ndarray:
+        U, U_bar, _ = self._split(U)
+        X = np.asarray(X, float)
+        Xn = self.learned.step(X, U_bar, params)
+        dU = U - U_bar
+        dv = self._kv * _thrust_axis(X[:, Q])[0] * dU.sum(axis=1)[:, None]
+        Xn[:, V] += dv
+        Xn[:, W] += dU @ self._Bw.T
+        if self._trapezoid:
+            Xn[:, P] += 0.5 * self.dt * dv
+        return Xn
+
+    def linearize(self, X, U, params=None):
+        U, U_bar, inside = self._split(U)
+        X = np.ascontiguousarray(X, dtype=float)
+        Xn, A, B = self.learned.linearize(X, U_bar, params)
+        # the network's input Jacobian through u_bar = clip(mean(u)) 1: its column sum / 4 inside the band
+        B = np.repeat((inside[:, None] * B.sum(axis=2) / 4.0)[:, :, None], 4, axis=2)
+        dU = U - U_bar
+        r3, dr3 = _thrust_axis(X[:, Q])
+        excess = dU.sum(axis=1)
+        dv = self._kv * r3 * excess[:, None]
+        dv_du = self._kv * r3[:, :, None] * (1.0 - inside)[:, None, None] * np.ones(4)  # (M, 3, 4)
+        dv_dq = self._kv * dr3 * excess[:, None, None]
+        Xn[:, V] += dv
+        Xn[:, W] += dU @ self._Bw.T
+        A[:, 3:6, 6:10] += dv_dq
+        B[:, 3:6] += dv_du
+        B[:, 10:13] += self._Bw[None] - (inside[:, None, None] * self._Bw.sum(axis=1)[None, :, None] / 4.0)
+        if self._trapezoid:
+            Xn[:, P] += 0.5 * self.dt * dv
+            A[:, 0:3, 6:10] += 0.5 * self.dt * dv_dq
+            B[:, 0:3] += 0.5 * self.dt * dv_du
+        return Xn, A, B
+
+    def casadi_step(self) -> ca.Function:
+        F = self.learned.casadi_step()
+        x, u = ca.SX.sym("x", NX), ca.SX.sym("u", NU)
+        Wl = ca.SX.sym("W_last", *self.model.weights[-1].shape)
+        bl = ca.SX.sym("b_last", self.model.weights[-1].shape[0])
+        c_bar = ca.fmin(ca.fmax(ca.sum1(u) / 4.0, self.band[0]), self.band[1])
+        du = u - c_bar
+        q = x[6:10]
+        qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+        r3 = ca.vertcat(2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx),
+                        qw**2 - qx**2 - qy**2 + qz**2) / ca.dot(q, q)
+        xn = F(x, ca.repmat(c_bar, 4, 1), Wl, bl)
+        dv = self._kv * r3 * ca.sum1(du)
+        dp = 0.5 * self.dt * dv if self._trapezoid else ca.SX.zeros(3)
+        xn = xn + ca.vertcat(dp, dv, ca.SX.zeros(4), ca.mtimes(ca.DM(self._Bw), du))
+        return ca.Function("input_prior_step", [x, u, Wl, bl], [xn], ["x", "u", "W_last", "b_last"], ["x_next"])
+
+
 # --- any CasADi function -----------------------------------------------------------------------
 class CasadiDynamics:
     """Any CasADi ``F(x (13), u (4)) -> x_next (13)`` over ``dt`` [s]; Jacobians by CasADi AD.
