@@ -281,7 +281,8 @@ class ActiveLearningOptions:
             object.__setattr__(self, "kalman_noise_std", tuple(float(v) for v in noise))
         _check_kalman_options(self)
         if self.input_prior not in ("auto", *INPUT_PRIORS):
-            raise ValueError(f"input_prior: expected 'auto' or one of {INPUT_PRIORS}, got {self.input_prior!r}")
+            raise ValueError(f"input_prior: expected 'auto' or one of {INPUT_PRIORS}, "
+                             f"got {self.input_prior!r}")
         if self.gain_lock not in GAIN_LOCKS or (self.gain_lock != "none" and self.learner != "sgd"):
             raise ValueError(f"gain_lock: expected one of {GAIN_LOCKS}, and 'none' unless learner='sgd'; "
                              f"got {self.gain_lock!r} with learner={self.learner!r}")

@@ -353,7 +353,8 @@ class InputPriorDynamics:
 
     def __init__(self, learned: LearnedDynamics, vehicle: Vehicle, band_std: float = 2.0):
         if not isinstance(learned, LearnedDynamics):
-            raise ValueError(f"InputPriorDynamics.learned: expected a LearnedDynamics, got {type(learned).__name__}")
+            raise ValueError(f"InputPriorDynamics.learned: expected a LearnedDynamics, "
+                             f"got {type(learned).__name__}")
         if not (np.isfinite(band_std) and band_std > 0):
             raise ValueError(f"InputPriorDynamics.band_std: expected > 0 training stds, got {band_std}")
         self.learned, self.model, self.dt, self.vehicle = learned, learned.model, learned.dt, vehicle
@@ -428,7 +429,8 @@ class InputPriorDynamics:
         dv = self._kv * r3 * ca.sum1(du)
         dp = 0.5 * self.dt * dv if self._trapezoid else ca.SX.zeros(3)
         xn = xn + ca.vertcat(dp, dv, ca.SX.zeros(4), ca.mtimes(ca.DM(self._Bw), du))
-        return ca.Function("input_prior_step", [x, u, Wl, bl], [xn], ["x", "u", "W_last", "b_last"], ["x_next"])
+        return ca.Function("input_prior_step", [x, u, Wl, bl], [xn],
+                           ["x", "u", "W_last", "b_last"], ["x_next"])
 
 
 # --- any CasADi function -----------------------------------------------------------------------
