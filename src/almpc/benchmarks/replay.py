@@ -253,10 +253,14 @@ class _TimedDynamics:
 
 
 def make_solver(replay: Replay, **config_overrides):
-    """A fresh :class:`MPCSolver` of the replay's model and config, its dynamics timed."""
-    from almpc.control.mpc import LearnedDynamics, MPCSolver
+    """A fresh :class:`MPCSolver` of the replay's model and config (the flight's dynamics: with the
+    rigid body's input path for a model trained on real logs), its dynamics timed."""
+    from almpc.control.controllers import planning_dynamics
+    from almpc.control.mpc import MPCSolver
+    from almpc.systems.vehicles import get_vehicle
 
-    solver = MPCSolver(replay.config(**config_overrides), LearnedDynamics(replay.model))
+    dynamics = planning_dynamics(replay.model, get_vehicle(replay.spec.vehicle))
+    solver = MPCSolver(replay.config(**config_overrides), dynamics)
     solver.dynamics = _TimedDynamics(solver.dynamics)
     return solver
 

@@ -310,6 +310,17 @@ def resolve_input_prior(input_prior: str, model) -> str:
     return "none" if getattr(model, "input_map", None) is None else "rigid_body"
 
 
+def planning_dynamics(model, vehicle: Vehicle, input_prior: str = "auto"):
+    """The MPC's dynamics of a learned controller: ``LearnedDynamics(model)``, wrapped in
+    ``InputPriorDynamics`` where ``input_prior`` resolves to "rigid_body" (:func:`resolve_input_prior`)."""
+    from almpc.control.mpc import InputPriorDynamics, LearnedDynamics
+
+    dynamics = LearnedDynamics(model)
+    if resolve_input_prior(input_prior, model) == "rigid_body":
+        dynamics = InputPriorDynamics(dynamics, vehicle)
+    return dynamics
+
+
 def _positive(value) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and value > 0
 
@@ -431,7 +442,7 @@ class ActiveLearningMPC:
     def __init__(self, vehicle: Vehicle, ref, model: DiscreteTimeMLP, *, uncertainty_aware: bool,
                  online_learning: bool, options: ActiveLearningOptions | None = None,
                  control_dt: float = 0.01, name: str = ""):
-        from almpc.control.mpc import InputPriorDynamics, LearnedDynamics, MPCConfig, MPCController, MPCSolver
+        from almpc.control.mpc import MPCConfig, MPCController, MPCSolver
 
         self.options = ActiveLearningOptions() if options is None else options
         ratio = model.dt / control_dt
@@ -445,10 +456,7 @@ class ActiveLearningMPC:
         self.config = MPCConfig.for_vehicle(vehicle, N=opt.N, horizon=opt.horizon,
                                             **_fixed_weight_fields(opt, uncertainty_aware))
         self.input_prior = resolve_input_prior(opt.input_prior, model)
-        dynamics = LearnedDynamics(model)
-        if self.input_prior == "rigid_body":
-            dynamics = InputPriorDynamics(dynamics, vehicle)
-        self.solver = MPCSolver(self.config, dynamics)
+        self.solver = MPCSolver(self.config, planning_dynamics(model, vehicle, self.input_prior))
         self.ut = UnscentedTransform(opt.alpha, opt.kappa, opt.beta)
         # compiled UT and one-point forward pass (same results as the numpy reference to round-off)
         self.fast = FastModelUT(model, self.ut) if opt.compiled else None
