@@ -51,10 +51,9 @@ class FlightSpec:
 # The default replays: the payload on the circle (bounds active on some QPs) and two aggressive
 # references whose body rates exceed w_max (bounds active on most), the lemniscate with wind. Adaptive
 # with the payload crashes on the lemniscate at 9 s and on the transposed parabola. The shipped
-# Crazyflie model (thrust inputs, 10 ms step) is not a default either: Adaptive crashes (ground contact)
-# on hover in default, heavy, payload, wind and mixed_props and on the circle; it completes 10 s of
-# hover in wind_gust (0.64 m RMSE, bounds active on 97 % of the QPs: CRAZYFLIE_FLIGHT) and of the line
-# in default (0.56 m, 98 %) (seed 0).
+# Crazyflie model (thrust inputs, 10 ms step) is not a default either; its replay is the gusty hover
+# (CRAZYFLIE_FLIGHT), solved with the flight's dynamics (the rigid body's input path, docs/models.md;
+# with the network alone Adaptive crashed most Crazyflie flights, docs/mpc.md).
 DEFAULT_FLIGHTS = (
     FlightSpec("paper250", "payload", "circle"),
     FlightSpec("paper250", "wind", "lemniscate"),
