@@ -118,3 +118,19 @@ def test_crazyflie_heavy_hover_that_crashed_now_completes():
     assert before.status == "crashed"
     assert after.status == "completed" and after.counters["mpc_success"] == 350
     assert after.position_rmse_m < 0.05
+
+
+@pytest.mark.parametrize(("vehicle", "prior", "expected"), [
+    ("paper250", "auto", LearnedDynamics), ("crazyflie", "auto", InputPriorDynamics),
+    ("crazyflie", "none", LearnedDynamics), ("paper250", "rigid_body", InputPriorDynamics)])
+def test_the_controllers_plan_with_the_resolved_dynamics(vehicle, prior, expected):
+    """"auto" leaves the paper250 controllers on the network alone (their flights bit-identical to
+    before the prior existed); the shipped Crazyflie model gets the rigid body's input path."""
+    from almpc.control.controllers import make_controller
+    from almpc.trajectories import get_reference
+
+    veh = get_vehicle(vehicle)
+    ctrl = make_controller("adaptive", veh, get_reference("hover", vehicle=veh),
+                           model=shipped_model(vehicle, "discrete"),
+                           options=ActiveLearningOptions(input_prior=prior))
+    assert type(ctrl.solver.dynamics) is expected
