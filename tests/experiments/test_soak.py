@@ -61,6 +61,27 @@ def test_goals_flat_and_growing():
     assert grow["step_time_growth"] == pytest.approx(0.4) and not grow["time_flat"]
 
 
+def test_a_crashed_soak_read_back_from_json_aggregates_and_renders():
+    """A soak that crashed in minute 2 of 3, its rows through strict JSON (NaN -> null) as the report's
+    cache gives them, aggregated over seeds: every number keeps its column (NaN where no seed flew the
+    minute), and the table and goals render, crash stated."""
+    from almpc.io import dumps_strict
+
+    flown = {"step_ms_median": 1.0, "step_ms_p99": 2.0, "rss_mb": 300.0, "position_rmse_m": 0.05}
+    rows = [{"variant": "minute_1", "controller": "adaptive", "minute": 1, **flown, "crashed": False,
+             "crash_reason": "", "status": "completed", "learner_finite": True, "faults": "nan_burst@20"}]
+    rows += [{"variant": f"minute_{m}", "controller": "adaptive", "minute": m,
+              **dict.fromkeys(flown, float("nan")), "crashed": True, "crash_reason": "ground contact",
+              "status": "crashed", "learner_finite": True, "faults": ""} for m in (2, 3)]
+    back = json.loads(dumps_strict(rows))
+    assert back[2]["step_ms_median"] is None
+    agg = paper.aggregate_seeds([back])
+    assert [r["step_ms_median"] for r in agg][0] == 1.0 and np.isnan(agg[2]["step_ms_median"])
+    assert np.isnan(agg[2]["rss_mb_std"]) and agg[2]["crashed"] == 1
+    text = soak.soak_summary(agg)
+    assert "| 3 |" in text and "No crash: **not met**" in text
+
+
 def test_schedule_is_seeded_and_spaced():
     a = soak.fault_schedule(3, 600.0)
     assert a == soak.fault_schedule(3, 600.0) and a != soak.fault_schedule(4, 600.0)

@@ -86,6 +86,38 @@ def test_a_code_change_recomputes_and_no_change_reuses_the_cache(tmp_path):
     assert run() == {"cached": 2, "new": 0, "failed": 0}
 
 
+def test_redraw_reads_tasks_of_other_code_by_configuration_and_computes_nothing(tmp_path):
+    """``--redraw``: after a code change the tasks are found by kind, configuration and files (the
+    code digest that computed them counted per digest); a task not in the cache fails without
+    running; a task whose file bytes changed since it was cached is not reused."""
+    from almpc.reproduce.engine import code_digest
+
+    code, data = tmp_path / "code", tmp_path / "data.txt"
+    code.mkdir()
+    (code / "model.py").write_text("GAIN = 1.0\n")
+    data.write_text("one")
+    first = Engine(tmp_path / "out", SerialExecutor(), progress=False, code_root=code)
+    assert first.call("json:loads", {"s": "[1]"}) == [1]
+    assert first.call("json:loads", {"s": "[3]"}, files=(data,)) == [3]
+    old = code_digest(code)
+    (code / "model.py").write_text("GAIN = 1.5\n")  # a fix elsewhere: every hash changes
+
+    redraw = Engine(tmp_path / "out", SerialExecutor(), progress=False, code_root=code, redraw=True)
+    assert redraw.call("json:loads", {"s": "[1]"}) == [1]
+    assert redraw.call("json:loads", {"s": "[3]"}, files=(data,)) == [3]
+    with pytest.raises(TaskFailed, match="not in the cache"):
+        redraw.call("json:loads", {"s": "[2]"}, label="never ran")
+    assert redraw.counts == {"cached": 2, "new": 0, "failed": 1}
+    assert redraw.failures[0]["task"] == "never ran"
+    assert redraw.redraw.code_digests == {old: 2}
+    data.write_text("two")  # the file a cached task read changed: its result is not that task's
+    again = Engine(tmp_path / "out", SerialExecutor(), progress=False, code_root=code, redraw=True)
+    with pytest.raises(TaskFailed, match="not in the cache"):
+        again.call("json:loads", {"s": "[3]"}, files=(data,))
+    results = [p for p in (tmp_path / "out" / "cache").rglob("*.json") if not p.name.endswith(".task.json")]
+    assert len(results) == 2  # nothing was computed or written by the redraws
+
+
 def test_a_failed_task_is_counted_not_cached_and_the_others_run(tmp_path):
     engine = Engine(tmp_path, SerialExecutor(), progress=False)
     with pytest.raises(TaskFailed, match="JSONDecodeError"):

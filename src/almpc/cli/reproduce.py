@@ -8,6 +8,8 @@
 Writes DIR/index.html (self-contained, open it in a browser) and DIR/report.md. Every flight is a
 task cached under DIR/cache by a hash of its full setup and the model file's bytes: rerun the same
 command after an interruption and it resumes; rerun a finished one and only the report is redrawn.
+A code change gives new tasks (the code digest is in every hash); `--redraw` draws the report from the
+cached tasks anyway (after a fix of the report's own code), naming the code that computed them.
 Sections: payload, mixed_props, wind, trajectories, ua_ablation, loops, mass_growth, hyperparams,
 wind_line, table_iv, table_iv_real, table_vi, faults, soak, study (docs/reproduce.md).
 `almpc reproduce --out DIR --summary-md README_part.md` writes the summary table of a finished run.
@@ -30,6 +32,11 @@ def register(sub) -> None:
     p.add_argument("--seeds", type=int, default=None, help="seeds per section (default: the mode's)")
     p.add_argument("--model", default=None, help="learned model file (default: the shipped one)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--redraw", action="store_true",
+                   help="compute nothing: redraw the report from the tasks cached in --out, found by their "
+                        "configuration whatever code computed them (after a fix of the report's code; a "
+                        "task not in the cache fails; the report names the code digests the tasks came "
+                        "from). Give the mode and options of the run that computed them")
     p.add_argument("--summary-md", nargs="?", const="-", default=None, metavar="FILE",
                    help="run nothing: write the summary table of the finished run in --out as markdown "
                         "(for the README) to FILE, or stdout")
@@ -57,7 +64,8 @@ def main(args) -> int:
         raise ValueError(f"--seeds: expected an integer >= 1, got {args.seeds}")
     try:
         done = reproduce(args.out, only=only, quick=args.quick, workers=args.workers, address=args.address,
-                         seeds=args.seeds, model_path=args.model, progress=not args.no_progress)
+                         seeds=args.seeds, model_path=args.model, progress=not args.no_progress,
+                         redraw=args.redraw)
     except KeyboardInterrupt:
         print(f"almpc reproduce: interrupted; finished tasks are cached under {args.out}/cache; rerun the "
               "same command to resume", file=sys.stderr)

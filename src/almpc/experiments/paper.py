@@ -612,6 +612,8 @@ def aggregate_seeds(rows_per_seed: list[list[dict]]) -> list[dict]:
         for key, value in first.items():
             if key in row or key in ("crash_reason", "status", "learner_finite"):
                 continue
+            if value is None:  # a number that was NaN (strict JSON writes null): take its kind from a seed
+                value = next((r[key] for r in group if r.get(key) is not None), math.nan)
             if key in COUNTER_COLUMNS or key.startswith("count_"):
                 row[key] = int(sum(r.get(key, 0) for r in group))
             elif key.startswith(_OVER_FLOWN):

@@ -231,9 +231,13 @@ class Engine:
     in ``failures`` (nothing of it is cached, so a rerun tries it again).
     """
 
-    def __init__(self, out: str | Path, executor, progress: bool = True, code_root: str | Path | None = None):
+    def __init__(self, out: str | Path, executor, progress: bool = True, code_root: str | Path | None = None,
+                 redraw: bool = False):
         self.cache = Path(out) / "cache"
         self.code = code_digest(code_root)  # once per run: a code change gives new tasks
+        # redraw: compute nothing; every task is read from the cache by its configuration and files
+        # alone, whatever code computed it (:class:`RedrawIndex`); a task not there fails
+        self.redraw = RedrawIndex(self.cache) if redraw else None
         self.executor = executor
         self.counts = {"cached": 0, "new": 0, "failed": 0}
         # CPU seconds of the tasks on their workers, per section (new tasks: measured now; cached
@@ -248,6 +252,10 @@ class Engine:
         self.started = time.time()
 
     def path_of(self, task: Task) -> Path:
+        if self.redraw is not None:
+            found = self.redraw.find(task)
+            if found is not None:
+                return found
         h = task_hash(task, self.code)
         return self.cache / h[:2] / f"{h}{task.suffix}"
 
@@ -261,6 +269,11 @@ class Engine:
                 self._add_cpu(_recorded_cpu(path))
                 self._tick(new=1, done=1)
                 return path
+            if self.redraw is not None:
+                self.counts["failed"] += 1
+                message = "not in the cache (--redraw computes nothing)"
+                self.failures.append({"task": task.label, "hash": path.stem, "error": message})
+                raise TaskFailed(task.label, message)
             future = self._inflight.get(path)
             owner = future is None
             if owner:
@@ -351,7 +364,8 @@ class Engine:
         with atomic_path(path.with_suffix(".task.json")) as tmp:
             Path(tmp).write_text(canonical_json({"kind": task.kind, "label": task.label,
                                                  "config": task.config, "files": list(task.files),
-                                                 "cpu_s": round(cpu, 3)}))
+                                                 "file_sha256": _file_digests(task.files),
+                                                 "code": self.code, "cpu_s": round(cpu, 3)}))
         with atomic_path(path) as tmp:
             Path(tmp).write_bytes(data)
 
@@ -363,6 +377,55 @@ class Engine:
         if done:
             self._bar.update(done)
         self._bar.set_postfix(self.counts, refresh=True)
+
+
+def _file_digests(files) -> list[str]:
+    """SHA-256 hex of each file's bytes, in the order given."""
+    return [hashlib.sha256(Path(f).read_bytes()).hexdigest() for f in files]
+
+
+def _config_key(kind: str, config, files) -> str:
+    """What identifies a task apart from the code: its kind, configuration and file paths."""
+    return canonical_json({"kind": kind, "config": config, "files": sorted(str(f) for f in files)})
+
+
+class RedrawIndex:
+    """The tasks of a cache by configuration, for ``almpc reproduce --redraw``: redraw a report (after
+    a fix of the report's own code, say) from finished tasks, computing nothing.
+
+    A task is found when a ``.task.json`` of the cache has its kind, configuration and file paths and,
+    where it recorded them (caches written since), the same file bytes; several matches: the newest.
+    ``code_digests`` counts the code digests of the tasks read ("not recorded" for older caches): the
+    report names them, since the code that computed a redrawn task is not the code that draws it."""
+
+    def __init__(self, cache: Path):
+        self._by_key: dict[str, list[tuple[float, Path, dict]]] = {}
+        self.code_digests: dict[str, int] = {}
+        self._lock = threading.Lock()
+        for meta in sorted(Path(cache).glob("*/*.task.json")):
+            try:
+                info = json.loads(meta.read_text())
+                key = _config_key(info["kind"], info["config"], info.get("files", ()))
+            except (OSError, ValueError, KeyError):
+                continue  # a damaged entry is not a task (a recompute would rewrite it)
+            result = meta.with_name(meta.name.removesuffix(".task.json")
+                                    + (".npz" if info["kind"] == FLIGHT else ".json"))
+            if result.is_file():
+                self._by_key.setdefault(key, []).append((result.stat().st_mtime, result, info))
+
+    def find(self, task: Task) -> Path | None:
+        """The cached result of ``task`` (newest match), or None."""
+        matches = sorted(self._by_key.get(_config_key(task.kind, task.config, task.files), ()),
+                         key=lambda m: m[0], reverse=True)
+        for _, path, info in matches:
+            recorded = info.get("file_sha256")
+            if recorded is not None and recorded != _file_digests(task.files):
+                continue
+            with self._lock:
+                digest = info.get("code", "not recorded")
+                self.code_digests[digest] = self.code_digests.get(digest, 0) + 1
+            return path
+        return None
 
 
 def _recorded_cpu(path: Path) -> float:

@@ -498,6 +498,9 @@ def summary_markdown(out: str | Path) -> str:
     head = (f"`{data['command']}` (commit {env.get('commit', '?')}, {env.get('executor', '?')}, "
             f"{env.get('machine', '?')}; wall time {env.get('wall_s', float('nan')):.0f} s; tasks "
             f"{tasks.get('cached', 0)} cached, {tasks.get('new', 0)} new, {tasks.get('failed', 0)} failed).")
+    if env.get("redrawn_from_code_digests"):
+        digests = ", ".join(f"{d[:12]} ({n})" for d, n in env["redrawn_from_code_digests"].items())
+        head += f" Redrawn from the cache (`--redraw`): the tasks were computed by code digest {digests}."
     return (f"{head}\n\n{len(claims)} claims: {tally}. The full report (every section's table, figure "
             "and command): `almpc reproduce --out DIR`, then open `DIR/index.html` (docs/reproduce.md).\n\n"
             + _claims_md(claims))
