@@ -385,15 +385,17 @@ def _file_digests(files) -> list[str]:
 
 
 def _config_key(kind: str, config, files) -> str:
-    """What identifies a task apart from the code: its kind, configuration and file paths."""
-    return canonical_json({"kind": kind, "config": config, "files": sorted(str(f) for f in files)})
+    """What identifies a task apart from the code and its files' bytes: its kind, configuration and
+    file names (names, not paths: the hash holds the bytes, so a checkout elsewhere reads the same
+    cache)."""
+    return canonical_json({"kind": kind, "config": config, "files": sorted(Path(f).name for f in files)})
 
 
 class RedrawIndex:
     """The tasks of a cache by configuration, for ``almpc reproduce --redraw``: redraw a report (after
     a fix of the report's own code, say) from finished tasks, computing nothing.
 
-    A task is found when a ``.task.json`` of the cache has its kind, configuration and file paths and,
+    A task is found when a ``.task.json`` of the cache has its kind, configuration and file names and,
     where it recorded them (caches written since), the same file bytes; several matches: the newest.
     ``code_digests`` counts the code digests of the tasks read ("not recorded" for older caches): the
     report names them, since the code that computed a redrawn task is not the code that draws it."""
