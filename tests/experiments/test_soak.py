@@ -75,6 +75,8 @@ def test_a_crashed_soak_read_back_from_json_aggregates_and_renders():
               "status": "crashed", "learner_finite": True, "faults": ""} for m in (2, 3)]
     back = json.loads(dumps_strict(rows))
     assert back[2]["step_ms_median"] is None
+    goals = soak.soak_goals(back)  # the per-seed rows as the report's claims read them
+    assert goals["crashed"] and goals["learner_finite"] and goals["step_time_growth"] == 0.0
     agg = paper.aggregate_seeds([back])
     assert [r["step_ms_median"] for r in agg][0] == 1.0 and np.isnan(agg[2]["step_ms_median"])
     assert np.isnan(agg[2]["rss_mb_std"]) and agg[2]["crashed"] == 1

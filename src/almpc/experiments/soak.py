@@ -191,7 +191,7 @@ def soak_goals(rows: list[dict]) -> dict:
     """The soak's goals from its per-minute rows: crash, learner finite, step-time growth (median of
     the last flown minute vs the second, or the first if only one), memory slope [MB/min] (least
     squares from the second minute on)."""
-    flown = [r for r in rows if math.isfinite(r.get("rss_mb", math.nan))]
+    flown = [r for r in rows if _finite(r.get("rss_mb"))]  # (JSON gives a minute not flown as null)
     if not flown:
         return {"crashed": True, "learner_finite": not any(_nonfinite(r) for r in rows),
                 "step_time_growth": math.nan, "memory_mb_per_min": math.nan, "time_flat": False,
@@ -205,6 +205,10 @@ def soak_goals(rows: list[dict]) -> dict:
             "learner_finite": not any(_nonfinite(r) for r in rows),
             "step_time_growth": float(growth), "memory_mb_per_min": slope,
             "time_flat": bool(growth < FLAT_TIME_GROWTH), "memory_flat": bool(slope < FLAT_MEMORY_MB_PER_MIN)}
+
+
+def _finite(value) -> bool:
+    return value is not None and math.isfinite(value)
 
 
 def _nonfinite(row: dict) -> int:
