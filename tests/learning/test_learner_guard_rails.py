@@ -363,7 +363,7 @@ def test_a_shocked_layer_is_rolled_back_within_a_few_transitions(kind):
     for x, u, x_next in stream[:300]:
         learner.observe(x, u, x_next)
         old_rule.observe(x, u, x_next)
-    assert learner.counters == dict.fromkeys(LEARNER_COUNTERS, 0)
+    assert nonzero(learner.counters) == {}
     good = [a.copy() for a in learner._guard.good]
     shock(learner, rng)
     shock(old_rule, np.random.default_rng(11))
@@ -392,7 +392,7 @@ def test_no_rollback_on_a_noisy_stream_whose_world_changes(kind):
     learner = make_learner(kind, model)
     for x, u, x_next in stream:
         learner.observe(x, u, x_next)
-    assert learner.counters == dict.fromkeys(LEARNER_COUNTERS, 0)
+    assert nonzero(learner.counters) == {}
     assert learner._guard.evidence < GuardRails().cusum_threshold / 4
 
 
