@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import socket
@@ -116,6 +117,32 @@ def test_redraw_reads_tasks_of_other_code_by_configuration_and_computes_nothing(
         again.call("json:loads", {"s": "[3]"}, files=(data,))
     results = [p for p in (tmp_path / "out" / "cache").rglob("*.json") if not p.name.endswith(".task.json")]
     assert len(results) == 2  # nothing was computed or written by the redraws
+
+
+def test_a_task_asked_for_twice_at_once_runs_once_and_both_get_it_written(tmp_path, monkeypatch):
+    """Two sections ask for the same task at once: it runs once, and the second request returns only
+    once the result is on disk (it used to return when the result was computed, before the write:
+    ENOENT in a full run)."""
+    import threading
+    import time
+
+    engine = Engine(tmp_path, SerialExecutor(), progress=False)
+    write, started = engine._write, threading.Event()
+
+    def slow_write(*args, **kwargs):
+        started.set()
+        time.sleep(0.3)
+        write(*args, **kwargs)
+
+    monkeypatch.setattr(engine, "_write", slow_write)
+    task = Task("call", {"function": "json:loads", "kwargs": {"s": "[7]"}}, (), "shared")
+    first = threading.Thread(target=engine.result_path, args=(task,))
+    first.start()
+    assert started.wait(5)
+    path = engine.result_path(task)  # asked while the first request writes
+    assert path.is_file() and json.loads(path.read_text()) == [7]
+    first.join()
+    assert engine.counts == {"cached": 0, "new": 1, "failed": 0}
 
 
 def test_a_failed_task_is_counted_not_cached_and_the_others_run(tmp_path):

@@ -246,7 +246,7 @@ class Engine:
         self._section = threading.local()
         self.failures: list[dict] = []
         self._lock = threading.Lock()
-        self._inflight: dict[str, concurrent.futures.Future] = {}
+        self._written: dict[Path, threading.Event] = {}  # tasks running: set once written
         self._stopped = False
         self._bar = _progress_bar() if progress else None
         self.started = time.time()
@@ -264,7 +264,7 @@ class Engine:
             raise TaskFailed(task.label, "the run was stopped")
         path = self.path_of(task)
         with self._lock:
-            if path.is_file() and path not in self._inflight:
+            if path.is_file() and path not in self._written:
                 self.counts["cached"] += 1
                 self._add_cpu(_recorded_cpu(path))
                 self._tick(new=1, done=1)
@@ -274,32 +274,49 @@ class Engine:
                 message = "not in the cache (--redraw computes nothing)"
                 self.failures.append({"task": task.label, "hash": path.stem, "error": message})
                 raise TaskFailed(task.label, message)
-            future = self._inflight.get(path)
-            owner = future is None
+            written = self._written.get(path)
+            owner = written is None  # the first request runs it; the others wait until it is written
             if owner:
+                written = self._written[path] = threading.Event()
                 self._tick(new=1)
-        if owner:  # submit outside the lock: the serial executor runs the task right here
-            executor = _LOCAL if local else self.executor
-            future = executor.submit(task.kind, task.config)
+        if not owner:
+            return self._wait_written(path, written, task)
+        try:
+            return self._run(path, task, local)
+        finally:
             with self._lock:
-                self._inflight[path] = future
+                self._written.pop(path, None)
+            written.set()
+
+    def _run(self, path: Path, task: Task, local: bool) -> Path:
+        """Run ``task`` (this thread owns it), write its result to ``path``; failures counted."""
+        executor = _LOCAL if local else self.executor  # the serial executor runs the task right here
+        future = executor.submit(task.kind, task.config)
         try:
             data, cpu = self._wait(future, task)
         except Exception as err:  # noqa: BLE001 - one task's failure must not stop the others
             message = _last_line(err)
             with self._lock:
-                if owner and not self._stopped:  # a task cut off by Ctrl-C is not a failure
+                if not self._stopped:  # a task cut off by Ctrl-C is not a failure
                     self.counts["failed"] += 1
                     self.failures.append({"task": task.label, "hash": path.stem, "error": message})
                     self._tick(done=1)
             raise TaskFailed(task.label, message) from err
-        if owner:
-            self._write(path, task, data, cpu)
-            with self._lock:
-                self._add_cpu(cpu)
-                self.counts["new"] += 1
-                self._inflight.pop(path, None)
-                self._tick(done=1)
+        self._write(path, task, data, cpu)
+        with self._lock:
+            self._add_cpu(cpu)
+            self.counts["new"] += 1
+            self._tick(done=1)
+        return path
+
+    def _wait_written(self, path: Path, written: threading.Event, task: Task) -> Path:
+        """A task another thread runs: its path once the result is written (not merely computed: a
+        request that returned on the result alone read a file not yet there, ENOENT, in a full run)."""
+        while not written.wait(timeout=1.0):
+            if self._stopped:
+                raise TaskFailed(task.label, "the run was stopped")
+        if not path.is_file():
+            raise TaskFailed(task.label, "failed (counted once, by the request that ran it)")
         return path
 
     def _wait(self, future: concurrent.futures.Future, task: Task) -> tuple[bytes, float]:
