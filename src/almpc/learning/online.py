@@ -884,6 +884,20 @@ class _PosteriorLastLayer(_GuardedLearner):
     Kalman): one guarded observe and one roll-back for both. Subclasses set ``model``, ``_output``
     (features -> prediction) and ``_update(x_prev, x_now, phi, u_prev) -> (theta, P)``."""
 
+    def observe(self, x_prev, u_prev, x_now, *, trusted: bool = True) -> float:
+        """One update (RLS) or filter step (Kalman); returns the forward error before it (guard rails:
+        as SGDLastLayer.observe)."""
+        x_prev, u_prev, x_now = _check_transition(x_prev, u_prev, x_now)
+        if self._guard is not None:
+            return self._observe_guarded(x_prev, u_prev, x_now, trusted)
+        phi, err = self._predict(x_prev, u_prev, x_now)
+        self._theta, self._P = self._update(x_prev, x_now, phi, u_prev)
+        return err
+
+    @property
+    def last_layer(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._theta[:, :-1].copy(), self._theta[:, -1].copy()
+
     def _observe_guarded(self, x_prev, u_prev, x_now, trusted: bool) -> float:
         """:meth:`observe` behind the :class:`GuardRails` (same arithmetic when no guard fires)."""
         g = self._guard
@@ -967,10 +981,6 @@ class RLSLastLayer(_PosteriorLastLayer):
             self._guard.reset((self._theta, self._P))
 
     @property
-    def last_layer(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._theta[:, :-1].copy(), self._theta[:, -1].copy()
-
-    @property
     def covariance(self) -> np.ndarray:
         """``P ((H+1), (H+1))``: posterior covariance of each output's ``[w_j, b_j]`` over ``r``."""
         return self._P.copy()
@@ -984,15 +994,6 @@ class RLSLastLayer(_PosteriorLastLayer):
         phi_t = np.append(np.asarray(phi, float), 1.0)
         var = self.noise_variance * float(phi_t @ self._P @ phi_t)
         return np.diag(var * self.model.output_std**2)
-
-    def observe(self, x_prev, u_prev, x_now, *, trusted: bool = True) -> float:
-        """One RLS update; returns the forward error before it (guard rails: as SGDLastLayer.observe)."""
-        x_prev, u_prev, x_now = _check_transition(x_prev, u_prev, x_now)
-        if self._guard is not None:
-            return self._observe_guarded(x_prev, u_prev, x_now, trusted)
-        phi, err = self._predict(x_prev, u_prev, x_now)
-        self._theta, self._P = self._update(x_prev, x_now, phi, u_prev)
-        return err
 
     def _predict(self, x_prev, u_prev, x_now) -> tuple[np.ndarray, float]:
         phi = self.model.features(x_prev, u_prev)
@@ -1565,10 +1566,6 @@ class KalmanLastLayer(_PosteriorLastLayer):
             self._guard.reset((self._theta, self._P))
 
     @property
-    def last_layer(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._theta[:, :-1].copy(), self._theta[:, -1].copy()
-
-    @property
     def counters(self) -> dict[str, int]:
         """:data:`LEARNER_COUNTERS` -> count since :meth:`reset`, ``extrapolated_updates`` included."""
         return {**super().counters, "extrapolated_updates": int(self.extrapolated_updates)}
@@ -1643,15 +1640,6 @@ class KalmanLastLayer(_PosteriorLastLayer):
                 P[j] *= 1.0 - beta
                 P[j][np.diag_indices_from(P[j])] += beta * self._P0[j]
                 self.covariance_inflations += 1
-
-    def observe(self, x_prev, u_prev, x_now, *, trusted: bool = True) -> float:
-        """One filter step; returns the forward error before it (guard rails: as SGDLastLayer.observe)."""
-        x_prev, u_prev, x_now = _check_transition(x_prev, u_prev, x_now)
-        if self._guard is not None:
-            return self._observe_guarded(x_prev, u_prev, x_now, trusted)
-        phi, err = self._predict(x_prev, u_prev, x_now)
-        self._theta, self._P = self._update(x_prev, x_now, phi, u_prev)
-        return err
 
     def _predict(self, x_prev, u_prev, x_now) -> tuple[np.ndarray, float]:
         phi, pred = self._forward(x_prev, u_prev, self._theta[:, :-1], self._theta[:, -1])
