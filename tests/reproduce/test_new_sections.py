@@ -7,28 +7,11 @@ import json
 import math
 import sys
 import types
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from almpc.reproduce.engine import Engine, SerialExecutor
-
-NANOBENCH = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "nanobench"
-# one flight per family, cut to its first rows (seconds of data; the loader cleans them as any flight)
-TINY_FLIGHTS = {"B2_circle_fast_rep1": 900, "B7_oval_fast_rep1": 900, "B3_figure8_slow_rep1": 900}
-
-
-@pytest.fixture(scope="module")
-def tiny_nanobench(tmp_path_factory) -> Path:
-    if not NANOBENCH.is_dir():
-        pytest.skip(f"no NanoBench flights at {NANOBENCH}")
-    out = tmp_path_factory.mktemp("nanobench")
-    for stem, rows in TINY_FLIGHTS.items():
-        lines = (NANOBENCH / f"{stem}.csv").read_text().splitlines(keepends=True)[: rows + 1]
-        (out / f"{stem}.csv").write_text("".join(lines))
-        (out / f"{stem}_metadata.yaml").write_text((NANOBENCH / f"{stem}_metadata.yaml").read_text())
-    return out
 
 
 def _run(tmp_path, name, settings):

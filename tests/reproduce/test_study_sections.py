@@ -14,20 +14,8 @@ from almpc.reproduce import extra_report as X
 from almpc.reproduce.own import output_form_row
 from almpc.reproduce.sections import section_config
 
-from .test_new_sections import NANOBENCH, TINY_FLIGHTS, _report_draws, _run
-
-
-@pytest.fixture(scope="module")
-def tiny_nb(tmp_path_factory) -> Path:
-    """test_new_sections' tiny NanoBench folder: three families, one truncated flight each."""
-    if not NANOBENCH.is_dir():
-        pytest.skip(f"no NanoBench flights at {NANOBENCH}")
-    out = tmp_path_factory.mktemp("nanobench")
-    for stem, rows in TINY_FLIGHTS.items():
-        lines = (NANOBENCH / f"{stem}.csv").read_text().splitlines(keepends=True)[: rows + 1]
-        (out / f"{stem}.csv").write_text("".join(lines))
-        (out / f"{stem}_metadata.yaml").write_text((NANOBENCH / f"{stem}_metadata.yaml").read_text())
-    return out
+from .conftest import NANOBENCH
+from .test_new_sections import _report_draws, _run
 
 
 class RecordingEngine:
@@ -190,20 +178,20 @@ def test_output_form_claims_follow_the_relative_rule():
 
 
 @pytest.mark.slow  # trainings, four almpc subprocesses
-def test_study_heading_rows_equal_almpc_study_lofo(tiny_nb, tmp_path):
+def test_study_heading_rows_equal_almpc_study_lofo(tiny_nanobench, tmp_path):
     """The section's rows are the numbers of `almpc study lofo --kinds discrete --no-identify
     --discrete-args "--frame heading"` on the same flights and budget, exactly; the subprocesses' CPU
     time is counted for the section; the report draws both figures."""
     from almpc.cli import main
 
-    params = {"data": str(tiny_nb), "families": ("oval",), "frames": ("heading",), "epochs": 1,
+    params = {"data": str(tiny_nanobench), "families": ("oval",), "frames": ("heading",), "epochs": 1,
               "patience": 0, "horizons": (0.1, 0.5)}
     done, result = _run(tmp_path / "r", "study_heading", {"params": params, "seeds": 1})
     assert done["counts"] == {"cached": 0, "new": 1, "failed": 0}
     fold = result.flights[0][0]["result"]["folds"][0]
     assert fold["subprocess_cpu_s"] > 0.5 and result.cpu_s >= fold["subprocess_cpu_s"]  # imports alone
     out = tmp_path / "lofo"
-    assert main(["study", "lofo", "--data", str(tiny_nb), "--out", str(out), "--families", "oval",
+    assert main(["study", "lofo", "--data", str(tiny_nanobench), "--out", str(out), "--families", "oval",
                  "--kinds", "discrete", "--no-identify", "--horizons", "0.1,0.5", "--discrete-args",
                  "--frame heading", "--", "--epochs", "1", "--patience", "0", "--seed", "0", "--dt", "0.01",
                  "--loss", "cauchy", "--loss-scale", "1", "--threads", "1"]) == 0
@@ -222,23 +210,23 @@ def test_study_heading_rows_equal_almpc_study_lofo(tiny_nb, tmp_path):
 
 
 @pytest.mark.slow  # six trainings
-def test_study_output_form_rows_equal_almpc_study_output_form(tiny_nb, tmp_path, capsys):
+def test_study_output_form_rows_equal_almpc_study_output_form(tiny_nanobench, tmp_path, capsys):
     """One task per variant gives the rows of `almpc study output_form --json` (all variants in one
     process) on the same flights and budget, exactly (the training wall time aside)."""
     from almpc.cli import main
 
-    params = {"data": str(tiny_nb), "epochs": 1, "patience": 0}
+    params = {"data": str(tiny_nanobench), "epochs": 1, "patience": 0}
     done, result = _run(tmp_path / "r", "study_output_form", {"params": params, "seeds": 1})
     assert done["counts"] == {"cached": 0, "new": 3, "failed": 0}
     capsys.readouterr()
-    assert main(["study", "output_form", "--data", str(tiny_nb), "--vehicle", "crazyflie", "--epochs",
+    assert main(["study", "output_form", "--data", str(tiny_nanobench), "--vehicle", "crazyflie", "--epochs",
                  "1", "--patience", "0", "--seed", "0", "--json"]) == 0
     theirs = json.loads(capsys.readouterr().out)
     expected = [output_form_row({"variant": name, **entry}) for name, entry in theirs["results"].items()]
     ours = json.loads(json.dumps(result.per_seed[0]))
     strip = lambda rows: [{k: v for k, v in r.items() if k != "train_s"} for r in rows]  # noqa: E731
     assert strip(ours) == strip(json.loads(json.dumps(expected)))
-    assert result.command == ("almpc study output_form --data " + str(tiny_nb)
+    assert result.command == ("almpc study output_form --data " + str(tiny_nanobench)
                               + " --vehicle crazyflie --epochs 1 --patience 0 --seed 0 --json")
     _report_draws(tmp_path, result, 1, "residual vs the other form")
 
