@@ -21,7 +21,9 @@ the same QPs for both, whatever the flight runner does.
 
 acados gets the same network (heading-frame wrapper, trapezoid position update, residual output,
 ``interval / dt`` model steps per interval) written in CasADi SX with its last layer (10 x H + 10)
-as parameters, checked equal to almpc's ``DiscreteTimeMLP.step`` to 1e-10 before building; the
+as parameters, checked equal to almpc's planning step to 1e-10 before building (for a model with an
+input map, the Crazyflie's, that is ``InputPriorDynamics``: the network on the clipped collective
+thrust plus the rigid body's input path, as the controller plans with it); the
 same OCP: N = 20 over 1 s, LINEAR_LS with the replay's stage weights (acados scales stage costs by
 the interval in this version, so they are divided by it), hard bounds on v, w and u, SQP_RTI,
 GAUSS_NEWTON, FULL_CONDENSING_HPIPM (BALANCE, as the paper), Levenberg-Marquardt 1e-4, discrete
@@ -83,6 +85,8 @@ def worker_main(args) -> int:
 
 def _replay_worker(args):
     from almpc.benchmarks import replay as rp
+    from almpc.control.controllers import planning_dynamics
+    from almpc.systems.vehicles import get_vehicle
 
     blocks, problems, labels = [], [], []
     _WORKER_REPLAYS.clear()
@@ -95,7 +99,10 @@ def _replay_worker(args):
         _WORKER_REPLAYS.append(replay)
         solvers = {}  # QP back end -> its solver (one warm-start chain each)
         path = Path(args.problem) / f"problem{i}.npz"
-        _write_problem(path, replay.model, replay.config(), rp.make_solver(replay).steps_per_interval,
+        # the MPC's own dynamics (rp.make_solver's, unwrapped): with the input prior where it plans so
+        dynamics = planning_dynamics(replay.model, get_vehicle(replay.spec.vehicle))
+        _write_problem(path, dynamics, replay.config(),
+                       rp.make_solver(replay).steps_per_interval,
                        **{f"r_{k}": v for k, v in replay.arrays.items()})
         blocks.append(lambda start, stop, backend, s=solvers, r=replay:
                       _replay_chunk(s, r, start, stop, backend))
@@ -187,15 +194,26 @@ def _micro_worker(args):
     return [block], [str(path)], [f"{MICRO}, {reference}"]
 
 
-def _write_problem(path: Path, model, cfg, steps_per_interval: int, **extra) -> None:
-    """The network's numbers, the OCP's and check points of one model step, for the acados side."""
+def _write_problem(path: Path, dynamics, cfg, steps_per_interval: int, **extra) -> None:
+    """The network's numbers, the OCP's and check points of one model step, for the acados side.
+
+    ``dynamics``: the MPC's model step as almpc plans with it: a ``DiscreteTimeMLP`` or
+    ``LearnedDynamics`` (the network alone) or an ``InputPriorDynamics`` (the network on the clipped
+    collective thrust plus the rigid body's input path: a model trained on real logs), whose band,
+    torque map and thrust gain are written too, so that acados solves the same problem."""
+    from almpc.control.mpc import InputPriorDynamics
+
+    model = getattr(dynamics, "model", dynamics)
+    prior = {}
+    if isinstance(dynamics, InputPriorDynamics):
+        prior = dict(prior_band=np.array(dynamics.band), prior_Bw=dynamics._Bw, prior_kv=dynamics._kv)
     rng = np.random.default_rng(1)
     x_check = rng.normal(size=(16, 13)) * np.array([1] * 3 + [2] * 3 + [1] * 4 + [1] * 3)
     x_check[:, 6:10] /= np.linalg.norm(x_check[:, 6:10], axis=1, keepdims=True)
     u_check = rng.uniform(cfg.thrust_min, cfg.thrust_max, size=(16, 4))
     x_interval = x_check
     for _ in range(steps_per_interval):  # one shooting interval: the model's steps, input held
-        x_interval = model.step(x_interval, u_check)
+        x_interval = dynamics.step(x_interval, u_check)
     np.savez(path, dt=model.dt, input_mean=model.input_mean, input_std=model.input_std,
              output_mean=model.output_mean, output_std=model.output_std, residual=model.residual,
              heading=model.frame == "heading", trapezoid=model.position_update == "trapezoid",
@@ -205,8 +223,8 @@ def _write_problem(path: Path, model, cfg, steps_per_interval: int, **extra) -> 
              N=cfg.N, horizon=cfg.horizon, state_weights=cfg.stage_state_weights, u_weights=cfg.u_weights,
              lm=cfg.levenberg_marquardt, v_max=cfg.v_max, w_max=cfg.w_max,
              thrust_min=cfg.thrust_min, thrust_max=cfg.thrust_max,
-             x_check=x_check, u_check=u_check, x_next_check=model.step(x_check, u_check),
-             x_interval_check=x_interval, **extra)
+             x_check=x_check, u_check=u_check, x_next_check=dynamics.step(x_check, u_check),
+             x_interval_check=x_interval, input_prior=bool(prior), **prior, **extra)
 
 
 def _send(obj) -> None:
@@ -229,6 +247,10 @@ def casadi_network(prob, ca, form: str = "sx"):
     matrix-vector products in the generated code instead of SX's scalar expressions, so the code
     does not grow with the network's flops (the SX code of 128-128-64 is 20 MB of C and 8 min of
     gcc; 256-128-128-64's did not build within a run's 15 minutes). Its runtime differs: timed as such.
+
+    With ``prob["input_prior"]`` (a model trained on real logs, planned with the rigid body's input
+    path) each model step is ``InputPriorDynamics``'s: the network on the clipped collective thrust,
+    plus the thrust beyond the band along body z and the differential thrusts' torques.
     """
     sym = ca.MX if form == "mx" else ca.SX
     x, u = sym.sym("x", 13), sym.sym("u", 4)
@@ -239,7 +261,7 @@ def casadi_network(prob, ca, form: str = "sx"):
     b_last = p[10 * H:]
     dt = float(prob["dt"])
 
-    def network_frame_step(x):
+    def network_frame_step(x, u):
         v, w = x[3:6], x[10:13]
         q = ca.if_else(x[6] < 0, -x[6:10], x[6:10])  # canonical sign inside the network
         h = (ca.vertcat(v, q, w, u) - prob["input_mean"]) / prob["input_std"]
@@ -263,14 +285,26 @@ def casadi_network(prob, ca, form: str = "sx"):
         q = ca.vertcat(c * qw - s * qz, c * qx - s * qy, c * qy + s * qx, c * qz + s * qw)
         return ca.vertcat(planar(x[0:3]), planar(x[3:6]), q, x[10:13])
 
-    def model_step(x):
+    def model_step(x, u):
         if not bool(prob["heading"]):
-            return network_frame_step(x)
+            return network_frame_step(x, u)
         n = ca.sqrt(x[6] ** 2 + x[9] ** 2)  # x' = T_t^{-1} g(T_t x, u), t the twist of x about z
         c, s = x[6] / n, x[9] / n
-        return rotate(network_frame_step(rotate(x, c, -s)), c, s)
+        return rotate(network_frame_step(rotate(x, c, -s), u), c, s)
 
-    F = ca.Function("F", [x, u, p], [model_step(x)])
+    def prior_step(x, u):  # almpc.control.mpc.InputPriorDynamics.casadi_step
+        lo, hi = (float(b) for b in prob["prior_band"])
+        c_bar = ca.fmin(ca.fmax(ca.sum1(u) / 4.0, lo), hi)
+        du = u - c_bar
+        qw, qx, qy, qz = x[6], x[7], x[8], x[9]
+        r3 = ca.vertcat(2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx),
+                        qw**2 - qx**2 - qy**2 + qz**2) / ca.dot(x[6:10], x[6:10])
+        dv = float(prob["prior_kv"]) * r3 * ca.sum1(du)
+        dp = 0.5 * dt * dv if bool(prob["trapezoid"]) else ca.DM.zeros(3)
+        return model_step(x, ca.repmat(c_bar, 4, 1)) + ca.vertcat(
+            dp, dv, ca.DM.zeros(4), ca.mtimes(ca.DM(prob["prior_Bw"]), du))
+
+    F = ca.Function("F", [x, u, p], [prior_step(x, u) if bool(prob["input_prior"]) else model_step(x, u)])
     steps = int(prob["steps_per_interval"])
     if steps > 1:
         x, u, p = ca.MX.sym("x", 13), ca.MX.sym("u", 4), ca.MX.sym("p", 10 * H + 10)
@@ -290,7 +324,7 @@ def build_acados(prob, build_dir: Path, args):
                                   for xc, uc in zip(prob["x_check"], prob["u_check"], strict=True)])
                         - prob["x_next_check"]))
     if err > 1e-10:
-        raise RuntimeError(f"the CasADi network differs from almpc's DiscreteTimeMLP by {err}")
+        raise RuntimeError(f"the CasADi network differs from almpc's planning model step by {err}")
     interval = ca.Function("interval", [x, u, p], [x_next])
     err = np.max(np.abs(np.array([np.asarray(interval(xc, uc, p_value)).ravel()
                                   for xc, uc in zip(prob["x_check"], prob["u_check"], strict=True)])

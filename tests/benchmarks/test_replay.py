@@ -174,3 +174,46 @@ def test_the_crazyflie_replay_reproduces_its_u0(cache):
     assert len(cf) == 50 and solver.steps_per_interval == 5 and cf.arrays["W"].shape == (50, 10, 32)
     row = rp.replay_into(solver, cf, warmup=5)
     assert row["u0_max_abs_diff"] <= 1e-12 and row["statuses"] == {"success": 50}
+
+
+def _side_by_side_module():
+    import importlib.util
+
+    path = REPO / "benchmarks" / "acados_side_by_side.py"
+    spec = importlib.util.spec_from_file_location("acados_side_by_side", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("reference", ["circle", "crazyflie/wind_gust/hover"])
+@pytest.mark.parametrize("form", ["sx", "mx"])
+def test_the_acados_side_builds_the_step_almpc_plans_with(tmp_path, monkeypatch, reference, form):
+    """The replay worker's problem file + ``casadi_network`` (run here with the project's CasADi: the
+    acados side's code path) give almpc's planning step: the network alone for paper250, the network
+    plus the rigid body's input path (``InputPriorDynamics``) for the Crazyflie model: to 1e-10 per
+    model step and 1e-9 per shooting interval, at 16 random states and inputs over the whole thrust
+    range."""
+    import casadi as ca
+
+    monkeypatch.setenv("ALMPC_CACHE_DIR", str(tmp_path))
+    sbs = _side_by_side_module()
+    args = argparse.Namespace(models=None, reference=reference, duration=0.3, problem=str(tmp_path))
+    _, problems, _ = sbs._replay_worker(args)
+    with np.load(problems[0]) as prob:
+        prob = {k: prob[k] for k in prob.files}
+    crazyflie = reference.startswith("crazyflie")
+    assert bool(prob["input_prior"]) == crazyflie
+    assert int(prob["steps_per_interval"]) == (5 if crazyflie else 1)
+    x, u, p, x_next, F, p_value = sbs.casadi_network(prob, ca, form)
+    interval = ca.Function("interval", [x, u, p], [x_next])
+    checks = list(zip(prob["x_check"], prob["u_check"], strict=True))
+    one = np.array([np.asarray(F(xc, uc, p_value)).ravel() for xc, uc in checks])
+    whole = np.array([np.asarray(interval(xc, uc, p_value)).ravel() for xc, uc in checks])
+    assert np.max(np.abs(one - prob["x_next_check"])) <= 1e-10
+    assert np.max(np.abs(whole - prob["x_interval_check"])) <= 1e-9
+    if crazyflie:  # the prior changes the step: the network alone is far from it
+        from almpc.models import shipped_model
+
+        alone = shipped_model("crazyflie", "discrete").step(prob["x_check"], prob["u_check"])
+        assert np.max(np.abs(alone - prob["x_next_check"])) > 1e-3
