@@ -232,7 +232,9 @@ def test_parquet_rows_that_are_not_finite_are_dropped_and_reported(tmp_path, cap
     out = tmp_path / "m.npz"
     assert main(["train", "--data", str(path), "--out", str(out), "--epochs", "1", "--hidden", "8",
                  "--val-fraction", "0", "--no-progress"]) == 0
-    assert "rows kept 600 of 602" in capsys.readouterr().err  # 2 flights of 301 samples
+    captured = capsys.readouterr()
+    assert "rows kept 600 of 602" in captured.err  # 2 flights of 301 samples
+    assert "no validation flights" in captured.out and "nan" not in captured.out  # --val-fraction 0
     assert read_header(out)["provenance"]["cleaning"]["rows_dropped"] == {"non_finite": 2}
 
 

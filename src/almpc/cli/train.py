@@ -208,12 +208,19 @@ def run(args) -> int:
     if args.json:
         print(json.dumps(_strict(summary), allow_nan=False))
     else:
-        one_step = result.metrics.get("val_one_step", {})
-        print(f"wrote {out}: {args.kind}, dt {dt:g} s, {result.metrics['epochs_run']} epochs "
-              f"(best {result.metrics['best_epoch']}), val loss {result.metrics['best_val_loss']:.4g}, "
-              f"one-step RMSE v {one_step.get('v_rmse', float('nan')):.3g} m/s, "
-              f"w {one_step.get('w_rmse', float('nan')):.3g} rad/s")
+        print(_summary_line(out, args.kind, dt, result.metrics, len(val_f)))
     return 0
+
+
+def _summary_line(out, kind: str, dt: float, metrics: dict, n_val: int) -> str:
+    """The one text line of a finished training; without validation flights it says so instead of
+    printing NaN losses and RMSEs."""
+    head = f"wrote {out}: {kind}, dt {dt:g} s, {metrics['epochs_run']} epochs"
+    one_step = metrics.get("val_one_step") or {}
+    if n_val == 0 or "v_rmse" not in one_step:
+        return f"{head}, no validation flights (--val-fraction 0): no validation loss or one-step RMSE"
+    return (f"{head} (best {metrics['best_epoch']}), val loss {metrics['best_val_loss']:.4g}, "
+            f"one-step RMSE v {one_step['v_rmse']:.3g} m/s, w {one_step['w_rmse']:.3g} rad/s")
 
 
 def _input_map(args, vehicle, input_kind: str):
