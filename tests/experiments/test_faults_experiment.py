@@ -66,3 +66,23 @@ def test_tiny_fault_run_counts_the_injected_faults_and_states_the_goals(tmp_path
     assert "estimates_rejected 3" in text and "No crash: met" in text
     with pytest.raises(ValueError, match="references"):
         faults.run_faults(cfg, references=("line",))
+
+
+def test_the_default_faults_leave_out_what_the_learner_cannot_take():
+    """lr_shock multiplies SGD's learning rate: with the Kalman or RLS learner the default list drops
+    it, and naming it fails before any flight (it failed minutes into a run before)."""
+    from almpc.experiments import soak
+    from almpc.flight.faults import FAULT_NAMES
+
+    assert faults.faults_for("sgd") == FAULT_NAMES
+    for learner in ("kalman", "rls"):
+        assert faults.faults_for(learner) == tuple(f for f in FAULT_NAMES if f != "lr_shock")
+        assert faults.faults_for(learner, ["nan_burst", "learner_shock"]) == ("nan_burst", "learner_shock")
+        with pytest.raises(ValueError, match="--faults: lr_shock:factor=10 multiplies the SGD learner"):
+            faults.faults_for(learner, ["nan_burst", "lr_shock:factor=10"])
+        assert soak.soak_faults(learner) == tuple(f for f in soak.SOAK_FAULTS if f != "lr_shock")
+    assert soak.soak_faults("sgd") == soak.SOAK_FAULTS
+    cfg = paper.ExperimentConfig(out="unused", seeds=1, learner="kalman",
+                                 params={"faults": ("lr_shock",), "references": ("hover",)})
+    with pytest.raises(ValueError, match="--faults: lr_shock"):
+        paper.run_experiment("faults", cfg)

@@ -34,8 +34,8 @@ def register(sub) -> None:
     p.add_argument("--batch-sizes", default=None, help="hyperparams: comma-separated (default 1,10,20,40)")
     p.add_argument("--lrs", default=None, help="hyperparams: comma-separated (default 2e-1,2e-3,2e-5,2e-7)")
     p.add_argument("--faults", default=None,
-                   help="faults: comma-separated fault names (almpc.flight.faults; default all), soak: "
-                        "the names drawn from (default all but rotor_loss)")
+                   help="faults: comma-separated fault names (almpc.flight.faults; default all; lr_shock "
+                        "only with the sgd learner), soak: the names drawn from (default all but rotor_loss)")
     p.add_argument("--references", default=None, help="faults: hover and/or circle (default both)")
     p.add_argument("--minutes", type=float, default=None, help="soak: simulated minutes (default 3)")
     p.add_argument("--scenarios", default=None,

@@ -24,6 +24,7 @@ RECOVERY_FACTOR = 2.0   # back on track: error RMS under twice the pre-fault RMS
 RECOVERY_WINDOW_S = 0.5  # the error's trailing RMS window (one noisy step is not a departure)
 PRE_FAULT_WINDOW_S = 3.0  # the pre-fault RMSE is over [t_fault - 3 s, t_fault)
 ONLINE = ("static_ol", "adaptive")  # learner faults need online learning
+SGD_ONLY = ("lr_shock",)  # multiplies the SGD learner's learning rate: the other learners have none
 # Counters that are not failures (shown in the JSON, not in the table's failure list)
 _NOT_FAILURES = ("mpc_success", "faults_injected")
 
@@ -83,17 +84,33 @@ def _fault_time(text: str) -> float:
     return float(Fault.parse(text).params["t"])
 
 
-def run_faults(cfg, faults=FAULT_NAMES, references=FAULT_REFERENCES, workers: int = 1,
+def faults_for(learner: str, faults=None) -> tuple[str, ...]:
+    """The faults flown with ``learner``: ``faults`` (names or ``name:key=value``), by default every
+    fault the learner can take (:data:`SGD_ONLY` needs the SGD learner's learning rate). Raises
+    ValueError, before any flight, for an SGD-only fault named with another learner."""
+    if faults is None:
+        return tuple(f for f in FAULT_NAMES if learner == "sgd" or f not in SGD_ONLY)
+    faults = tuple(faults)
+    wrong = [f for f in faults if Fault.parse(f).name in SGD_ONLY and learner != "sgd"]
+    if wrong:
+        raise ValueError(f"--faults: {', '.join(wrong)} multiplies the SGD learner's learning rate; the "
+                         f"{learner} learner has none (leave it out, or --learner sgd)")
+    return faults
+
+
+def run_faults(cfg, faults=None, references=FAULT_REFERENCES, workers: int = 1,
                guard: bool = True) -> list[dict]:
-    """The six controllers x ``faults`` (names or ``name:key=value``) x ``references``, one flight
-    each (``cfg.duration`` or 12 s; the fault at its own ``t``, 5 s by default). ``guard=False``
-    flies the paper's raw loop (no estimate guard, no learner/solver guard rails)."""
+    """The six controllers x ``faults`` (names or ``name:key=value``; default :func:`faults_for` the
+    learner) x ``references``, one flight each (``cfg.duration`` or 12 s; the fault at its own ``t``,
+    5 s by default). ``guard=False`` flies the paper's raw loop (no estimate guard, no learner/solver
+    guard rails)."""
     from almpc.experiments import paper
     from almpc.experiments.pool import map_cells
 
     bad = [r for r in references if r not in ("hover", "circle")]
     if bad:
         raise ValueError(f"references: expected hover and/or circle, got {bad}")
+    faults = faults_for(cfg.options.get("learner") or cfg.learner or paper.PAPER_LEARNER, faults)
     controllers = paper._controllers(cfg, PAPER_CONTROLLERS)
     combos = list(fault_cells(faults, references, controllers))
     duration = cfg.duration or FAULT_DURATION_S

@@ -133,11 +133,23 @@ class SoakMeter:
         self._reset_minute()
 
 
-def run_soak(cfg, minutes: float = 3.0, fault_every: float = FAULT_EVERY_S, faults=SOAK_FAULTS,
+def soak_faults(learner: str, faults=None) -> tuple[str, ...]:
+    """The fault names a soak with ``learner`` draws from: ``faults``, by default :data:`SOAK_FAULTS`
+    less those the learner cannot take (``experiments.faults.faults_for``: ``lr_shock`` is SGD's)."""
+    from almpc.experiments.faults import faults_for
+
+    if faults is not None:
+        return faults_for(learner, faults)
+    return tuple(f for f in faults_for(learner) if f in SOAK_FAULTS)
+
+
+def run_soak(cfg, minutes: float = 3.0, fault_every: float = FAULT_EVERY_S, faults=None,
              reference: str = SOAK_REFERENCE, plot: bool = True, minute_s: float = 60.0) -> list[dict]:
     """Fly the soak (``cfg.seed``, ``cfg.options``, ``cfg.guard``); one row per simulated minute
     (minutes after a crash: ``status`` "crashed" and NaN numbers, so seeds stay aligned; a last
-    partial minute is a row of its own). ``minute_s``: the statistics' period [s] (tests: shorter)."""
+    partial minute is a row of its own). ``minute_s``: the statistics' period [s] (tests: shorter).
+    ``faults``: the names drawn from (default :data:`SOAK_FAULTS` less those the learner cannot take,
+    ``experiments.faults.faults_for``)."""
     import dataclasses
     import json
 
@@ -150,11 +162,13 @@ def run_soak(cfg, minutes: float = 3.0, fault_every: float = FAULT_EVERY_S, faul
     if not (math.isfinite(minutes) and minutes > 0):
         raise ValueError(f"minutes: expected > 0, got {minutes}")
     duration = 60.0 * minutes
+    learner = cfg.learner or PAPER_LEARNER
+    faults = soak_faults(learner, faults)
     schedule = fault_schedule(cfg.seed, duration, fault_every, faults)
     options = {**cfg.options} if cfg.guard else {**cfg.options, "guard_rails": False}
     setup = FlightSetup("adaptive", schedule_scenario(schedule), reference, duration=duration, seed=cfg.seed,
                         model_path=cfg.model_path, options=options, guard_estimates=cfg.guard,
-                        learner=cfg.learner or PAPER_LEARNER)
+                        learner=learner)
     flight = build(setup)
     steps = int(round(duration / setup.control_dt))
     x_des, _ = FlatnessPlanner(flight.vehicle).plan(flight.reference, np.arange(steps) * setup.control_dt)
