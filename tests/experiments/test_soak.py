@@ -28,8 +28,9 @@ def test_meter_gives_each_minutes_step_time_memory_and_rmse():
     durations = [0.011 if k % 10 == 9 else 0.001 for k in range(per_minute * minutes)]
     memory = iter([100.0, 103.0])
     rows = []
+    cpu = [d / 2 for d in durations]  # the process ran for half of each step's wall time
     meter = soak.SoakMeter(x_des, controller=None, control_dt=0.01, schedule=[(0.5, "nan_burst"), (1.2, "x")],
-                           minute_s=1.0, sink=rows.append, clock=_Clock(durations),
+                           minute_s=1.0, sink=rows.append, clock=_Clock(durations), cpu_clock=_Clock(cpu),
                            memory=lambda: next(memory))
     for k in range(per_minute * minutes):
         x = np.zeros(13)
@@ -41,6 +42,8 @@ def test_meter_gives_each_minutes_step_time_memory_and_rmse():
     expected = np.array([11.0 if k % 10 == 9 else 1.0 for k in range(99)])
     assert first["step_ms_median"] == pytest.approx(1.0, abs=1e-9)
     assert first["step_ms_p99"] == pytest.approx(np.percentile(expected, 99), abs=1e-9)
+    assert first["step_cpu_ms_median"] == pytest.approx(0.5, abs=1e-9)
+    assert first["step_cpu_ms_p99"] == pytest.approx(np.percentile(expected / 2, 99), abs=1e-9)
     assert first["position_rmse_m"] == pytest.approx(0.1, abs=1e-12)
     assert second["position_rmse_m"] == pytest.approx(np.sqrt(0.125), abs=1e-12)
     assert (first["rss_mb"], second["rss_mb"]) == (100.0, 103.0)
@@ -59,6 +62,27 @@ def test_goals_flat_and_growing():
     grow = soak.soak_goals(rows([200, 200, 210, 220], [5, 5, 6, 7]))
     assert grow["memory_mb_per_min"] == pytest.approx(10.0) and not grow["memory_flat"]
     assert grow["step_time_growth"] == pytest.approx(0.4) and not grow["time_flat"]
+    assert grow["time_clock"] == "wall"  # rows without CPU times (older caches): the wall time judged
+
+
+def test_the_flat_time_goal_judges_the_cpu_time_per_step_and_reports_the_wall_time():
+    """A loaded machine: the wall time per step doubles while the process's CPU time per step stays
+    flat -> flat (a leak would grow the CPU time: not flat)."""
+    def rows(wall, cpu):
+        return [{"minute": i + 1, "variant": f"minute_{i + 1}", "rss_mb": 200.0, "step_ms_median": w,
+                 "step_cpu_ms_median": c, "step_cpu_ms_p99": 2 * c, "step_ms_p99": 2 * w, "crashed": False,
+                 "learner_finite": True, "position_rmse_m": 0.05}
+                for i, (w, c) in enumerate(zip(wall, cpu, strict=True))]
+
+    loaded = soak.soak_goals(rows([2.0, 1.0, 1.5, 2.0], [1.2, 0.8, 0.82, 0.84]))
+    assert loaded["time_clock"] == "cpu" and loaded["time_flat"]
+    assert loaded["step_time_growth"] == pytest.approx(0.05)
+    assert loaded["step_wall_time_growth"] == pytest.approx(1.0)
+    leak = soak.soak_goals(rows([1.0, 1.0, 1.0, 1.0], [0.8, 0.8, 1.0, 1.2]))
+    assert not leak["time_flat"] and leak["step_time_growth"] == pytest.approx(0.5)
+    text = soak.soak_summary(rows([2.0, 1.0, 1.5, 2.0], [1.2, 0.8, 0.82, 0.84]))
+    assert "CPU time per step median growth +5.0 %" in text and "wall time +100.0 %" in text
+    assert "| 2 | 1 | 2 | 0.8 / 1.6 |" in text
 
 
 def test_a_crashed_soak_read_back_from_json_aggregates_and_renders():

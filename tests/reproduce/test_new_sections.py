@@ -246,7 +246,7 @@ def test_soak_section_is_run_soak_flown_on_a_worker(tmp_path):
         plot=False,
         minute_s=1.5,
     )
-    measured = ("step_ms_median", "step_ms_p99", "rss_mb")
+    measured = ("step_ms_median", "step_ms_p99", "step_cpu_ms_median", "step_cpu_ms_p99", "rss_mb")
     assert [{k: v for k, v in r.items() if k not in measured} for r in result.per_seed[0]] == json.loads(
         json.dumps([{k: v for k, v in r.items() if k not in measured} for r in theirs])
     )

@@ -5,11 +5,11 @@ The faults (drawn with the flight's seed from :data:`SOAK_FAULTS`, at ``20 s x i
 composed into the scenario (``default+nan_burst:t=18.3+...``), so the flight is one ordinary
 ``almpc.flight`` flight. It is flown with a light sink instead of the full :class:`FlightRecord`
 (which keeps every step, and would grow the memory being measured): per simulated minute
-(:class:`SoakMeter`) the control-step wall time (median, p99 [ms]: from one step's start to the
-next), the process's resident memory at the minute's end [MB], the position RMSE [m], whether the
-learner's last layer was finite at every check (every 100 steps), the faults injected and the
-failure counters. Each minute is appended to ``<out>/soak_s<seed>.jsonl`` as it ends; the plot of
-the three over time is ``<out>/soak_s<seed>.png``.
+(:class:`SoakMeter`) the control-step wall time and the process's CPU time per step (median, p99
+[ms]: from one step's start to the next), the process's resident memory at the minute's end [MB],
+the position RMSE [m], whether the learner's last layer was finite at every check (every 100
+steps), the faults injected and the failure counters. Each minute is appended to
+``<out>/soak_s<seed>.jsonl`` as it ends; the plot of the three over time is ``<out>/soak_s<seed>.png``.
 
 ``rotor_loss`` is left out of the draw: it is permanent and compounds (the next one scales the
 same rotor again), so after a few the vehicle has no thrust margin left; the fault experiment
@@ -33,7 +33,10 @@ SOAK_REFERENCE = "warped_ellipse"
 FAULT_EVERY_S = 20.0
 LEARNER_CHECK_STEPS = 100
 # "flat": from the second minute (the first holds the warm-up) to the last, the median step time
-# grows by less than this fraction and the memory by less than this many MB per minute
+# grows by less than this fraction and the memory by less than this many MB per minute. The step
+# time judged is the process's CPU time per step: on a shared machine the wall time per step follows
+# the other jobs' load (1.0-25.6 ms medians in one 30-minute soak), while a leak or a growing buffer
+# grows the CPU time too. The wall time is reported beside it.
 FLAT_TIME_GROWTH = 0.2
 FLAT_MEMORY_MB_PER_MIN = 1.0
 
@@ -75,29 +78,31 @@ class SoakMeter:
     ``x_des`` ``(steps, 13)`` the planned states; ``controller`` (its ``learner`` is checked every
     ``check_every`` steps, its ``counters`` read at each minute's end); ``schedule`` the faults;
     ``sink(row)`` gets every finished minute; ``counters()`` the flight's cumulative counters (default:
-    the controller's); ``clock`` and ``memory`` are injectable for tests.
+    the controller's); ``clock`` (wall [s]), ``cpu_clock`` (the process's CPU time [s]) and ``memory``
+    are injectable for tests.
     """
 
     def __init__(self, x_des, controller, control_dt: float, schedule=(), *, minute_s: float = 60.0,
-                 check_every: int = LEARNER_CHECK_STEPS, sink=None, clock=time.perf_counter, memory=rss_mb,
-                 counters=None):
+                 check_every: int = LEARNER_CHECK_STEPS, sink=None, clock=time.perf_counter,
+                 cpu_clock=time.process_time, memory=rss_mb, counters=None):
         self._x_des, self._controller, self._dt = x_des, controller, float(control_dt)
         self._per_minute = int(round(minute_s / self._dt))
         self._schedule, self._check_every, self._sink = list(schedule), int(check_every), sink
-        self._clock, self._memory = clock, memory
+        self._clock, self._cpu_clock, self._memory = clock, cpu_clock, memory
         self._counters = counters or (lambda: dict(getattr(controller, "counters", None) or {}))
         self.rows: list[dict] = []
-        self._last = None
+        self._last = self._last_cpu = None
         self._reset_minute()
 
     def _reset_minute(self):
-        self._times, self._errors, self._finite = [], [], True
+        self._times, self._cpu_times, self._errors, self._finite = [], [], [], True
 
     def __call__(self, step) -> None:
-        now = self._clock()
+        now, cpu = self._clock(), self._cpu_clock()
         if self._last is not None:
             self._times.append(now - self._last)
-        self._last = now
+            self._cpu_times.append(cpu - self._last_cpu)
+        self._last, self._last_cpu = now, cpu
         self._errors.append(float(np.linalg.norm(step.x_true[:3] - self._x_des[step.k][:3])))
         if (step.k + 1) % self._check_every == 0:
             self._finite &= learner_finite(self._controller) is not False
@@ -113,13 +118,15 @@ class SoakMeter:
         m = len(self.rows)
         t0, t1 = m * self._per_minute * self._dt, (m + 1) * self._per_minute * self._dt
         t1 = t1 if not crash_reason else t0 + len(self._errors) * self._dt
-        ms = np.asarray(self._times, float) * 1e3
+        ms, cpu_ms = np.asarray(self._times, float) * 1e3, np.asarray(self._cpu_times, float) * 1e3
         err = np.asarray(self._errors, float)
         self._finite &= learner_finite(self._controller) is not False
         counters = self._counters()
         row = {"variant": f"minute_{m + 1}", "controller": "adaptive", "minute": m + 1,
                "step_ms_median": float(np.median(ms)) if ms.size else math.nan,
                "step_ms_p99": float(np.percentile(ms, 99)) if ms.size else math.nan,
+               "step_cpu_ms_median": float(np.median(cpu_ms)) if cpu_ms.size else math.nan,
+               "step_cpu_ms_p99": float(np.percentile(cpu_ms, 99)) if cpu_ms.size else math.nan,
                "rss_mb": float(self._memory()),
                "position_rmse_m": float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
                "crashed": bool(crash_reason), "crash_reason": crash_reason,
@@ -203,22 +210,29 @@ def run_soak(cfg, minutes: float = 3.0, fault_every: float = FAULT_EVERY_S, faul
 
 def soak_goals(rows: list[dict]) -> dict:
     """The soak's goals from its per-minute rows: crash, learner finite, step-time growth (median of
-    the last flown minute vs the second, or the first if only one), memory slope [MB/min] (least
-    squares from the second minute on)."""
+    the last flown minute vs the second, or the first if only one: of the CPU time per step where the
+    rows have it, ``time_clock`` "cpu", else of the wall time, "wall"; both growths are returned),
+    memory slope [MB/min] (least squares from the second minute on)."""
     flown = [r for r in rows if _finite(r.get("rss_mb"))]  # (JSON gives a minute not flown as null)
     if not flown:
         return {"crashed": True, "learner_finite": not any(_nonfinite(r) for r in rows),
-                "step_time_growth": math.nan, "memory_mb_per_min": math.nan, "time_flat": False,
-                "memory_flat": False}
+                "step_time_growth": math.nan, "step_wall_time_growth": math.nan, "time_clock": "wall",
+                "memory_mb_per_min": math.nan, "time_flat": False, "memory_flat": False}
     base = flown[1] if len(flown) > 2 else flown[0]
     tail = [r for r in flown if r["minute"] >= base["minute"]]
-    growth = flown[-1]["step_ms_median"] / base["step_ms_median"] - 1.0
+
+    def growth(key):
+        return flown[-1][key] / base[key] - 1.0
+
+    has_cpu = all(_finite(r.get("step_cpu_ms_median")) for r in (base, flown[-1]))
+    judged = growth("step_cpu_ms_median") if has_cpu else growth("step_ms_median")
     slope = float(np.polyfit([r["minute"] for r in tail], [r["rss_mb"] for r in tail], 1)[0]) \
         if len(tail) > 1 else 0.0
     return {"crashed": any(bool(r["crashed"]) for r in rows),
             "learner_finite": not any(_nonfinite(r) for r in rows),
-            "step_time_growth": float(growth), "memory_mb_per_min": slope,
-            "time_flat": bool(growth < FLAT_TIME_GROWTH), "memory_flat": bool(slope < FLAT_MEMORY_MB_PER_MIN)}
+            "step_time_growth": float(judged), "step_wall_time_growth": float(growth("step_ms_median")),
+            "time_clock": "cpu" if has_cpu else "wall", "memory_mb_per_min": slope,
+            "time_flat": bool(judged < FLAT_TIME_GROWTH), "memory_flat": bool(slope < FLAT_MEMORY_MB_PER_MIN)}
 
 
 def _finite(value) -> bool:
@@ -236,12 +250,15 @@ def soak_summary(rows: list[dict]) -> str:
     means over the seeds that flew the whole minute), then the goals stated as met or not."""
     from almpc.experiments.paper import _fmt
 
-    lines = ["| minute | step median [ms] | step p99 [ms] | RSS [MB] | position RMSE [m] | learner nonfinite "
-             "| crashed | faults | MPC failed (cum.) | fallbacks (cum.) | learner rolled back (cum.) |",
-             "|" + "---|" * 11]
+    lines = ["| minute | step median [ms] | step p99 [ms] | step CPU median / p99 [ms] | RSS [MB] "
+             "| position RMSE [m] | learner nonfinite | crashed | faults | MPC failed (cum.) "
+             "| fallbacks (cum.) | learner rolled back (cum.) |",
+             "|" + "---|" * 12]
     for r in rows:
         minute = r["variant"].removeprefix("minute_")  # (an aggregated crash minute has no mean "minute")
-        lines.append(f"| {minute} | {_fmt(r['step_ms_median'])} | {_fmt(r['step_ms_p99'])} | "
+        cpu = f"{_fmt(r.get('step_cpu_ms_median'))} / {_fmt(r.get('step_cpu_ms_p99'))}" \
+            if r.get("step_cpu_ms_median") is not None else "-"
+        lines.append(f"| {minute} | {_fmt(r['step_ms_median'])} | {_fmt(r['step_ms_p99'])} | {cpu} | "
                      f"{_fmt(r['rss_mb'])} | {_fmt(r['position_rmse_m'])} | "
                      f"{_nonfinite(r)} | {int(r['crashed'])} | {r.get('faults') or '-'} | "
                      f"{r.get('count_mpc_failed', '')} | {r.get('count_fallback_commands', '')} | "
@@ -250,10 +267,15 @@ def soak_summary(rows: list[dict]) -> str:
     yes = {True: "met", False: "**not met**"}
     return ("\n".join(lines) + "\n\n**Goals.** No crash: " + yes[not g["crashed"]]
             + ". Learner finite throughout: " + yes[g["learner_finite"]]
-            + f". Flat step time (median growth {100 * g['step_time_growth']:+.1f} %, limit "
-            f"{100 * FLAT_TIME_GROWTH:.0f} %): " + yes[g["time_flat"]]
+            + f". Flat step time ({_clock_words(g)} median growth {100 * g['step_time_growth']:+.1f} %, "
+            f"limit {100 * FLAT_TIME_GROWTH:.0f} %; wall time {100 * g['step_wall_time_growth']:+.1f} %): "
+            + yes[g["time_flat"]]
             + f". Flat memory ({g['memory_mb_per_min']:+.2f} MB/min, limit {FLAT_MEMORY_MB_PER_MIN:g}): "
             + yes[g["memory_flat"]] + ".\n")
+
+
+def _clock_words(goals: dict) -> str:
+    return "CPU time per step" if goals["time_clock"] == "cpu" else "wall time per step"
 
 
 def plot_soak(rows: list[dict], path: Path, title: str = "soak") -> Path:
@@ -267,6 +289,7 @@ def plot_soak(rows: list[dict], path: Path, title: str = "soak") -> Path:
     fig, ax = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
     ax[0].plot(m, [r["step_ms_median"] for r in rows], "o-", label="median")
     ax[0].plot(m, [r["step_ms_p99"] for r in rows], "s--", label="p99")
+    ax[0].plot(m, [r.get("step_cpu_ms_median", math.nan) for r in rows], "^-", label="CPU median")
     ax[0].set_ylabel("control step [ms]")
     ax[0].legend()
     ax[1].plot(m, [r["rss_mb"] for r in rows], "o-")

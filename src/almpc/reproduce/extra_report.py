@@ -369,6 +369,7 @@ def fig_soak(result):
     fig, ax = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
     ax[0].plot(m, [r["step_ms_median"] for r in result.rows], "o-", label="median")
     ax[0].plot(m, [r["step_ms_p99"] for r in result.rows], "s--", label="p99")
+    ax[0].plot(m, [r.get("step_cpu_ms_median", np.nan) for r in result.rows], "^-", label="CPU median")
     ax[0].set_ylabel("control step [ms]")
     ax[0].legend(fontsize=8)
     ax[1].plot(m, [r["rss_mb"] for r in result.rows], "o-")
@@ -414,10 +415,11 @@ def claims_soak(rows, per_seed):
             C.outcome(
                 s,
                 item,
-                f"seed {seed}: flat step time (median growth < {100 * FLAT_TIME_GROWTH:.0f} %)",
+                f"seed {seed}: flat step time ({g['time_clock']} time per step, median growth "
+                f"< {100 * FLAT_TIME_GROWTH:.0f} %)",
                 "flat",
                 g["time_flat"],
-                f"{100 * g['step_time_growth']:+.1f} %",
+                f"{100 * g['step_time_growth']:+.1f} % (wall {100 * g['step_wall_time_growth']:+.1f} %)",
             ),
             C.outcome(
                 s,
