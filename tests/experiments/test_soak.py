@@ -103,9 +103,13 @@ def test_a_crashed_soak_read_back_from_json_aggregates_and_renders():
     assert goals["crashed"] and goals["learner_finite"] and goals["step_time_growth"] == 0.0
     agg = paper.aggregate_seeds([back])
     assert [r["step_ms_median"] for r in agg][0] == 1.0 and np.isnan(agg[2]["step_ms_median"])
+    assert agg[0]["faults"] == "nan_burst@20"  # the minute's faults survive the aggregation
+    other = [{**r, "faults": "lr_shock@21" if r["minute"] == 1 else ""} for r in back]
+    two = paper.aggregate_seeds([back, other])
+    assert two[0]["faults"] == "seed 1: nan_burst@20; seed 2: lr_shock@21" and two[1]["faults"] == ""
     assert np.isnan(agg[2]["rss_mb_std"]) and agg[2]["crashed"] == 1
     text = soak.soak_summary(agg)
-    assert "| 3 |" in text and "No crash: **not met**" in text
+    assert "| 3 |" in text and "No crash: **not met**" in text and "| nan_burst@20 |" in text
 
 
 def test_schedule_is_seeded_and_spaced():

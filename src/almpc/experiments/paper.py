@@ -618,6 +618,9 @@ def markdown_table(rows: list[dict], columns: tuple | None = None) -> str:
 _OVER_FLOWN = ("rmse_loop_",)
 # Columns that identify a row (everything else that is a number is averaged over seeds).
 _KEY_COLUMNS = ("variant", "case", "batch_size", "lr", "controller", "scenario", "reference")
+# Text columns kept through the aggregation: as they are where every seed has the same, else per seed
+# (the soak's faults of each minute: each seed draws its own schedule).
+_TEXT_COLUMNS = ("faults",)
 
 
 def aggregate_seeds(rows_per_seed: list[list[dict]]) -> list[dict]:
@@ -632,7 +635,9 @@ def aggregate_seeds(rows_per_seed: list[list[dict]]) -> list[dict]:
       completed: a crashed flight's RMSE covers a shorter, different flight);
     - lists -> element-wise mean over the completed flights;
     - counters (``n_*``, :data:`COUNTER_COLUMNS`, and ``count_*``) -> summed over every seed;
-    - ``rmse_loop_*`` (:data:`_OVER_FLOWN`) -> mean and std over every seed where finite.
+    - ``rmse_loop_*`` (:data:`_OVER_FLOWN`) -> mean and std over every seed where finite;
+    - :data:`_TEXT_COLUMNS` -> the text where every seed has the same, else ``"seed 1: ...; seed 2: ..."``
+      (1-based, in the order of ``rows_per_seed``); other text is dropped.
     """
     out = []
     for i, first in enumerate(rows_per_seed[0]):
@@ -654,6 +659,10 @@ def aggregate_seeds(rows_per_seed: list[list[dict]]) -> list[dict]:
             elif key.startswith(_OVER_FLOWN):
                 values = [r[key] for r in group]
                 row[key], row[f"{key}_std"] = _mean(values), _std(values)
+            elif key in _TEXT_COLUMNS:
+                texts = [r.get(key) or "" for r in group]
+                row[key] = texts[0] if len(set(texts)) == 1 else \
+                    "; ".join(f"seed {j + 1}: {t or '-'}" for j, t in enumerate(texts))
             elif isinstance(value, list):
                 columns = list(zip(*[r[key] for r in done], strict=True)) if done else [() for _ in value]
                 row[key] = [_mean(c) for c in columns]
