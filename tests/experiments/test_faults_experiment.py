@@ -86,3 +86,10 @@ def test_the_default_faults_leave_out_what_the_learner_cannot_take():
                                  params={"faults": ("lr_shock",), "references": ("hover",)})
     with pytest.raises(ValueError, match="--faults: lr_shock"):
         paper.run_experiment("faults", cfg)
+
+
+def test_the_failure_list_leaves_out_counters_that_are_not_failures():
+    row = {"count_mpc_success": 1190, "count_learner_extrapolated_updates": 1185, "count_mpc_qp_failed": 2,
+           "count_mpc_qp_failed_std": 0.0, "count_estimates_rejected": 0}
+    assert faults._failures(row) == "mpc_qp_failed 2"
+    assert faults._failures({"count_mpc_success": 5}) == "none"

@@ -25,8 +25,9 @@ RECOVERY_WINDOW_S = 0.5  # the error's trailing RMS window (one noisy step is no
 PRE_FAULT_WINDOW_S = 3.0  # the pre-fault RMSE is over [t_fault - 3 s, t_fault)
 ONLINE = ("static_ol", "adaptive")  # learner faults need online learning
 SGD_ONLY = ("lr_shock",)  # multiplies the SGD learner's learning rate: the other learners have none
-# Counters that are not failures (shown in the JSON, not in the table's failure list)
-_NOT_FAILURES = ("mpc_success", "faults_injected")
+# Counters that are not failures (shown in the JSON, not in the table's failure list); the Kalman
+# learner's extrapolated updates are most of its updates on any moving flight (an event, not a fault)
+_NOT_FAILURES = ("mpc_success", "faults_injected", "learner_extrapolated_updates")
 
 
 def recovery(t: np.ndarray, error: np.ndarray, fault_t: float, *, completed: bool = True,
