@@ -93,3 +93,15 @@ def test_the_failure_list_leaves_out_counters_that_are_not_failures():
            "count_mpc_qp_failed_std": 0.0, "count_estimates_rejected": 0}
     assert faults._failures(row) == "mpc_qp_failed 2"
     assert faults._failures({"count_mpc_success": 5}) == "none"
+
+
+def test_the_recovery_goal_is_not_measured_without_static_and_compares_with_it():
+    def row(controller, recovery, recovered=1.0):
+        return {"reference": "hover", "variant": "nan_burst", "controller": controller, "crashed": 0,
+                "seeds": 3, "completed": 3, "learner_nonfinite": 0, "recovered": recovered,
+                "recovery_s": recovery}
+
+    assert "(0 fault/reference pairs): not measured" in faults.fault_goals([row("adaptive", 0.5)])
+    assert "(1 fault/reference pairs): met" in faults.fault_goals([row("adaptive", 0.5), row("static", 0.5)])
+    later = faults.fault_goals([row("adaptive", 0.9), row("static", 0.5)])
+    assert "**not met** in 1: hover/nan_burst" in later

@@ -183,7 +183,8 @@ def fault_goals(rows: list[dict]) -> str:
             "Learner finite at the end: " + ("met" if not nonfinite else f"**not met** in {len(nonfinite)} "
                                               "cells: " + "; ".join(nonfinite)) + ".\n"
             f"Adaptive back on track no later than Static ({compared} fault/reference pairs): "
-            + ("met" if not later else f"**not met** in {len(later)}: " + "; ".join(later)) + ".\n")
+            + ("not measured (no fault flown by both)" if not compared else
+               "met" if not later else f"**not met** in {len(later)}: " + "; ".join(later)) + ".\n")
 
 
 def _rec(r: dict) -> str:
