@@ -105,3 +105,16 @@ def test_the_recovery_goal_is_not_measured_without_static_and_compares_with_it()
     assert "(1 fault/reference pairs): met" in faults.fault_goals([row("adaptive", 0.5), row("static", 0.5)])
     later = faults.fault_goals([row("adaptive", 0.9), row("static", 0.5)])
     assert "**not met** in 1: hover/nan_burst" in later
+
+
+def test_a_table_drawn_from_strict_json_shows_a_missing_number_as_n_a():
+    """Rows read back from an experiment's JSON carry null for a NaN (a crashed seed's recovery)."""
+    import json
+
+    from almpc.io import dumps_strict
+
+    row = {"reference": "hover", "variant": "rotor_loss", "controller": "adaptive", "crashed": 0, "seeds": 3,
+           "completed": 3, "learner_nonfinite": 0, "recovered": 0.0, "recovery_s": float("nan"),
+           "max_deviation_m": 1.17}
+    table = faults.faults_table(json.loads(dumps_strict([row])))
+    assert "| 0/3 | n/a | 1.17 |" in table and "None" not in table

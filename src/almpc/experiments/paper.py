@@ -594,6 +594,8 @@ FIGURES = {"convergence": _convergence_figures}
 
 
 def _fmt(value) -> str:
+    if value is None:  # a number that was NaN, read back from strict JSON
+        return "n/a"
     if isinstance(value, bool):
         return "yes" if value else "no"
     if isinstance(value, float):
