@@ -105,6 +105,16 @@ def test_the_recovery_goal_is_not_measured_without_static_and_compares_with_it()
     assert "(1 fault/reference pairs): met" in faults.fault_goals([row("adaptive", 0.5), row("static", 0.5)])
     later = faults.fault_goals([row("adaptive", 0.9), row("static", 0.5)])
     assert "**not met** in 1: hover/nan_burst" in later
+    # every Adaptive seed crashed (no completed flight: NaN fraction and time), read back from strict
+    # JSON (null): not back on track, where Static was
+    import json
+
+    from almpc.io import dumps_strict
+
+    crashed = {**row("adaptive", float("nan"), float("nan")), "crashed": 3, "completed": 0}
+    goals = faults.fault_goals(json.loads(dumps_strict([crashed, row("static", 0.5)])))
+    assert "**not met** in 1: hover/nan_burst (Adaptive recovered 0/3, n/a s" in goals
+    assert "No crash: **not met** in 1 cells: hover/nan_burst/adaptive (3/3)" in goals
 
 
 def test_a_table_drawn_from_strict_json_shows_a_missing_number_as_n_a():

@@ -173,9 +173,9 @@ def fault_goals(rows: list[dict]) -> str:
         if c != "adaptive" or s is None:
             continue
         compared += 1
-        a_rec, s_rec = a["recovered"] * a["completed"], s["recovered"] * s["completed"]
-        slower = math.isfinite(a["recovery_s"]) and math.isfinite(s["recovery_s"]) and \
-            a["recovery_s"] > s["recovery_s"] + 1e-9
+        a_rec, s_rec = _recovered_seeds(a), _recovered_seeds(s)
+        a_t, s_t = _number(a["recovery_s"]), _number(s["recovery_s"])
+        slower = math.isfinite(a_t) and math.isfinite(s_t) and a_t > s_t + 1e-9
         if a_rec < s_rec or slower:
             later.append(f"{ref}/{fault} (Adaptive {_rec(a)}, Static {_rec(s)})")
     return ("**Goals.** No crash: " + ("met" if not crashed else f"**not met** in {len(crashed)} cells: "
@@ -185,6 +185,18 @@ def fault_goals(rows: list[dict]) -> str:
             f"Adaptive back on track no later than Static ({compared} fault/reference pairs): "
             + ("not measured (no fault flown by both)" if not compared else
                "met" if not later else f"**not met** in {len(later)}: " + "; ".join(later)) + ".\n")
+
+
+def _number(value) -> float:
+    """A row's number as a float: NaN for a missing one (NaN in memory, null from strict JSON)."""
+    return math.nan if value is None else float(value)
+
+
+def _recovered_seeds(r: dict) -> float:
+    """Seeds that recovered: the completed seeds' recovered fraction x their count (0 when none
+    completed, whose fraction is NaN or null)."""
+    fraction = _number(r["recovered"])
+    return fraction * r["completed"] if r["completed"] and math.isfinite(fraction) else 0.0
 
 
 def _rec(r: dict) -> str:
