@@ -206,7 +206,8 @@ def _write_problem(path: Path, dynamics, cfg, steps_per_interval: int, **extra) 
     model = getattr(dynamics, "model", dynamics)
     prior = {}
     if isinstance(dynamics, InputPriorDynamics):
-        prior = dict(prior_band=np.array(dynamics.band), prior_Bw=dynamics._Bw, prior_kv=dynamics._kv)
+        prior = dict(prior_band=np.array(dynamics.band), prior_Bw=dynamics.torque_map,
+                     prior_kv=dynamics.thrust_gain)
     rng = np.random.default_rng(1)
     x_check = rng.normal(size=(16, 13)) * np.array([1] * 3 + [2] * 3 + [1] * 4 + [1] * 3)
     x_check[:, 6:10] /= np.linalg.norm(x_check[:, 6:10], axis=1, keepdims=True)

@@ -366,6 +366,17 @@ class InputPriorDynamics:
         self._kv = self.dt / vehicle.mass  # m/s per N over one step
         self._trapezoid = self.model.position_update == "trapezoid"
 
+    @property
+    def torque_map(self) -> np.ndarray:
+        """``(3, 4)`` [rad/s per N]: the body-rate change over one step per newton of each rotor's
+        thrust off the clipped collective."""
+        return self._Bw.copy()
+
+    @property
+    def thrust_gain(self) -> float:
+        """[m/s per N]: the speed change along body z over one step per newton of thrust beyond the band."""
+        return self._kv
+
     def default_params(self):
         return self.learned.default_params()
 
