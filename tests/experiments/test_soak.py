@@ -57,12 +57,18 @@ def test_goals_flat_and_growing():
                  "crashed": False, "learner_finite": True}
                 for i, (r, m) in enumerate(zip(rss, ms, strict=True))]
 
-    flat = soak.soak_goals(rows([300, 200, 200.5, 200], [9, 5, 5.2, 5.1]))  # minute 1: warm-up
-    assert flat["time_flat"] and flat["memory_flat"] and flat["memory_mb_per_min"] == pytest.approx(0.0)
-    grow = soak.soak_goals(rows([200, 200, 210, 220], [5, 5, 6, 7]))
+    flat = soak.soak_goals(rows([300, 200, 200.5, 200, 200.5, 200], [9, 5, 5.2, 5.1, 5.0, 5.1]))  # 1: warm-up
+    assert flat["time_flat"] and flat["memory_flat"]
+    assert flat["memory_mb_per_min"] == pytest.approx(0.0, abs=0.1)
+    grow = soak.soak_goals(rows([200, 200, 210, 220, 230, 240], [5, 5, 6, 7, 7, 7]))
     assert grow["memory_mb_per_min"] == pytest.approx(10.0) and not grow["memory_flat"]
     assert grow["step_time_growth"] == pytest.approx(0.4) and not grow["time_flat"]
     assert grow["time_clock"] == "wall"  # rows without CPU times (older caches): the wall time judged
+    short = soak.soak_goals(rows([200, 200, 200, 200], [5, 5, 6, 7]))  # 3 periods after the warm-up
+    assert short["time_flat"] is None and short["step_time_growth"] == pytest.approx(0.4)
+    text = soak.soak_summary([{**r, "step_ms_p99": 9.0, "position_rmse_m": 0.05, "crash_reason": ""}
+                              for r in rows([200, 200, 200, 200], [5, 5, 6, 7])])
+    assert "not judged (fewer than 5 periods after the first)" in text
 
 
 def test_the_flat_time_goal_judges_the_cpu_time_per_step_and_reports_the_wall_time():
@@ -74,13 +80,13 @@ def test_the_flat_time_goal_judges_the_cpu_time_per_step_and_reports_the_wall_ti
                  "learner_finite": True, "position_rmse_m": 0.05}
                 for i, (w, c) in enumerate(zip(wall, cpu, strict=True))]
 
-    loaded = soak.soak_goals(rows([2.0, 1.0, 1.5, 2.0], [1.2, 0.8, 0.82, 0.84]))
+    loaded = soak.soak_goals(rows([2.0, 1.0, 1.5, 2.0, 2.0, 2.0], [1.2, 0.8, 0.82, 0.84, 0.83, 0.84]))
     assert loaded["time_clock"] == "cpu" and loaded["time_flat"]
     assert loaded["step_time_growth"] == pytest.approx(0.05)
     assert loaded["step_wall_time_growth"] == pytest.approx(1.0)
-    leak = soak.soak_goals(rows([1.0, 1.0, 1.0, 1.0], [0.8, 0.8, 1.0, 1.2]))
+    leak = soak.soak_goals(rows([1.0] * 6, [0.8, 0.8, 1.0, 1.2, 1.2, 1.2]))
     assert not leak["time_flat"] and leak["step_time_growth"] == pytest.approx(0.5)
-    text = soak.soak_summary(rows([2.0, 1.0, 1.5, 2.0], [1.2, 0.8, 0.82, 0.84]))
+    text = soak.soak_summary(rows([2.0, 1.0, 1.5, 2.0, 2.0, 2.0], [1.2, 0.8, 0.82, 0.84, 0.83, 0.84]))
     assert "CPU time per step median growth +5.0 %" in text and "wall time +100.0 %" in text
     assert "| 2 | 1 | 2 | 0.8 / 1.6 |" in text
 

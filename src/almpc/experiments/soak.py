@@ -39,6 +39,10 @@ LEARNER_CHECK_STEPS = 100
 # grows the CPU time too. The wall time is reported beside it.
 FLAT_TIME_GROWTH = 0.2
 FLAT_MEMORY_MB_PER_MIN = 1.0
+# The step time is judged from this many flown periods after the warm-up one, else "too short": the
+# work of a period depends on its faults (fallback commands skip the MPC), so two or three short
+# periods compare their faults, not a growth (the reproduce report's quick soak: three 10 s periods).
+FLAT_TIME_MIN_PERIODS = 5
 
 
 def fault_schedule(seed: int, duration_s: float, every: float = FAULT_EVERY_S, faults=SOAK_FAULTS) -> list:
@@ -211,8 +215,9 @@ def run_soak(cfg, minutes: float = 3.0, fault_every: float = FAULT_EVERY_S, faul
 def soak_goals(rows: list[dict]) -> dict:
     """The soak's goals from its per-minute rows: crash, learner finite, step-time growth (median of
     the last flown minute vs the second, or the first if only one: of the CPU time per step where the
-    rows have it, ``time_clock`` "cpu", else of the wall time, "wall"; both growths are returned),
-    memory slope [MB/min] (least squares from the second minute on)."""
+    rows have it, ``time_clock`` "cpu", else of the wall time, "wall"; both growths are returned;
+    ``time_flat`` None, not judged, with fewer than :data:`FLAT_TIME_MIN_PERIODS` flown periods
+    after the first), memory slope [MB/min] (least squares from the second minute on)."""
     flown = [r for r in rows if _finite(r.get("rss_mb"))]  # (JSON gives a minute not flown as null)
     if not flown:
         return {"crashed": True, "learner_finite": not any(_nonfinite(r) for r in rows),
@@ -232,7 +237,8 @@ def soak_goals(rows: list[dict]) -> dict:
             "learner_finite": not any(_nonfinite(r) for r in rows),
             "step_time_growth": float(judged), "step_wall_time_growth": float(growth("step_ms_median")),
             "time_clock": "cpu" if has_cpu else "wall", "memory_mb_per_min": slope,
-            "time_flat": bool(judged < FLAT_TIME_GROWTH), "memory_flat": bool(slope < FLAT_MEMORY_MB_PER_MIN)}
+            "time_flat": bool(judged < FLAT_TIME_GROWTH) if len(flown) > FLAT_TIME_MIN_PERIODS else None,
+            "memory_flat": bool(slope < FLAT_MEMORY_MB_PER_MIN)}
 
 
 def _finite(value) -> bool:
@@ -264,7 +270,8 @@ def soak_summary(rows: list[dict]) -> str:
                      f"{r.get('count_mpc_failed', '')} | {r.get('count_fallback_commands', '')} | "
                      f"{r.get('count_learner_rolled_back', '')} |")
     g = soak_goals(rows)
-    yes = {True: "met", False: "**not met**"}
+    yes = {True: "met", False: "**not met**",
+           None: f"not judged (fewer than {FLAT_TIME_MIN_PERIODS} periods after the first)"}
     return ("\n".join(lines) + "\n\n**Goals.** No crash: " + yes[not g["crashed"]]
             + ". Learner finite throughout: " + yes[g["learner_finite"]]
             + f". Flat step time ({_clock_words(g)} median growth {100 * g['step_time_growth']:+.1f} %, "
