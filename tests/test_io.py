@@ -67,3 +67,16 @@ def test_dumps_strict_takes_numpy_values():
              "d": np.bool_(True), "e": (np.float64(0.5), np.array(np.nan)), 7: np.zeros((2, 1))}
     assert _strict_loads(dumps_strict(value)) == {"a": [1.0, None, None], "b": None, "c": 3, "d": True,
                                                   "e": [0.5, None], "7": [[0.0], [0.0]]}
+
+
+def test_number_or_nan_reads_back_what_dumps_strict_wrote():
+    import json
+    import math
+
+    from almpc.io import dumps_strict, number_or_nan
+
+    back = json.loads(dumps_strict([1.5, float("nan"), float("inf"), 2]))
+    assert back == [1.5, None, None, 2]
+    values = [number_or_nan(v) for v in back]
+    assert values[0] == 1.5 and values[3] == 2.0 and isinstance(values[3], float)
+    assert math.isnan(values[1]) and math.isnan(values[2])

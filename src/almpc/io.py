@@ -112,3 +112,9 @@ def json_safe(value):
 def dumps_strict(value, **kw) -> str:
     """JSON text of ``value`` with no NaN or Infinity (``null`` instead)."""
     return json.dumps(json_safe(value), allow_nan=False, **kw)
+
+
+def number_or_nan(value) -> float:
+    """A number read back from strict JSON as a float: ``null`` (a NaN or inf written by
+    :func:`dumps_strict`) is NaN."""
+    return math.nan if value is None else float(value)

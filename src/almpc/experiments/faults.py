@@ -16,6 +16,7 @@ import numpy as np
 
 from almpc.control.controllers import PAPER_CONTROLLERS
 from almpc.flight.faults import FAULT_NAMES, Fault
+from almpc.io import number_or_nan
 
 FAULT_REFERENCES = ("hover", "circle")
 FAULT_TIME_S = 5.0
@@ -174,7 +175,7 @@ def fault_goals(rows: list[dict]) -> str:
             continue
         compared += 1
         a_rec, s_rec = _recovered_seeds(a), _recovered_seeds(s)
-        a_t, s_t = _number(a["recovery_s"]), _number(s["recovery_s"])
+        a_t, s_t = number_or_nan(a["recovery_s"]), number_or_nan(s["recovery_s"])
         slower = math.isfinite(a_t) and math.isfinite(s_t) and a_t > s_t + 1e-9
         if a_rec < s_rec or slower:
             later.append(f"{ref}/{fault} (Adaptive {_rec(a)}, Static {_rec(s)})")
@@ -187,15 +188,10 @@ def fault_goals(rows: list[dict]) -> str:
                "met" if not later else f"**not met** in {len(later)}: " + "; ".join(later)) + ".\n")
 
 
-def _number(value) -> float:
-    """A row's number as a float: NaN for a missing one (NaN in memory, null from strict JSON)."""
-    return math.nan if value is None else float(value)
-
-
 def _recovered_seeds(r: dict) -> float:
     """Seeds that recovered: the completed seeds' recovered fraction x their count (0 when none
     completed, whose fraction is NaN or null)."""
-    fraction = _number(r["recovered"])
+    fraction = number_or_nan(r["recovered"])
     return fraction * r["completed"] if r["completed"] and math.isfinite(fraction) else 0.0
 
 

@@ -19,9 +19,10 @@ model file).
 
 from __future__ import annotations
 
-import math
 import tempfile
 from pathlib import Path
+
+from almpc.io import number_or_nan
 
 # --- soak ----------------------------------------------------------------------------------------------
 
@@ -184,8 +185,8 @@ def run_study_section(cfg, engine, log: list) -> list[dict]:
             "train_s": r["wall_s"],
         }
         for h, e in r["errors"].items():
-            row[f"v_rmse_{h}s"] = _num(e.get("v_rmse"))
-            row[f"w_rmse_{h}s"] = _num(e.get("w_rmse"))
+            row[f"v_rmse_{h}s"] = number_or_nan(e.get("v_rmse"))
+            row[f"w_rmse_{h}s"] = number_or_nan(e.get("w_rmse"))
         rows.append(row)
     return rows
 
@@ -213,8 +214,6 @@ def study_command(cfg) -> str:
     return " ; ".join(parts) + sub
 
 
-def _num(value) -> float:
-    return math.nan if value is None else float(value)
 
 
 def data_files(csvs: list[str]) -> tuple[str, ...]:
@@ -343,8 +342,8 @@ def _heading_row(r: dict, variant: str, by_h: dict) -> dict:
         row |= {"train_flights": r["train"]["train_flights"], "epochs_run": r["train"]["epochs_run"],
                 "best_epoch": r["train"]["best_epoch"]}
     for h, e in by_h.items():
-        row[f"v_rmse_{h}s"] = _num(e.get("v_rmse"))
-        row[f"w_rmse_{h}s"] = _num(e.get("w_rmse"))
+        row[f"v_rmse_{h}s"] = number_or_nan(e.get("v_rmse"))
+        row[f"w_rmse_{h}s"] = number_or_nan(e.get("w_rmse"))
         row[f"diverged_{h}s"] = int(e.get("diverged") or 0)
     return row
 
@@ -426,14 +425,15 @@ def output_form_row(r: dict) -> dict:
     s = r["one_step"]
     row = {"reference": "validation flights", "variant": r["variant"], "status": "completed",
            "crashed": False, "crash_reason": "", "epochs_run": r["epochs_run"], "best_epoch": r["best_epoch"],
-           "train_s": r["wall_s"], "one_step_v_rmse": _num(s["v_rmse"]), "one_step_w_rmse": _num(s["w_rmse"]),
-           "one_step_att_deg": _num(s["attitude_rmse_deg"])}
+           "train_s": r["wall_s"], "one_step_v_rmse": number_or_nan(s["v_rmse"]),
+           "one_step_w_rmse": number_or_nan(s["w_rmse"]),
+           "one_step_att_deg": number_or_nan(s["attitude_rmse_deg"])}
     for key, e in r.items():
         if key.startswith("rollout_"):
             h = key[len("rollout_"):]  # "0.5s"
-            row[f"p_rmse_{h}"] = _num(e["p_rmse"])
-            row[f"v_rmse_{h}"] = _num(e["v_rmse"])
-            row[f"att_deg_{h}"] = _num(e["attitude_rmse_deg"])
+            row[f"p_rmse_{h}"] = number_or_nan(e["p_rmse"])
+            row[f"v_rmse_{h}"] = number_or_nan(e["v_rmse"])
+            row[f"att_deg_{h}"] = number_or_nan(e["attitude_rmse_deg"])
     return row
 
 

@@ -15,11 +15,12 @@ of every CSV and metadata file it reads and of the model files.
 
 from __future__ import annotations
 
-import math
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from almpc.io import number_or_nan
 
 DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "nanobench"
 VEHICLE = "crazyflie"
@@ -165,15 +166,13 @@ def run_real(cfg, engine, log: list) -> list[dict]:
                 "crash_reason": "",
             }
             for h, s in by_model.get(model, {}).items():
-                row[f"v_rmse_{h}s"] = _num(s.get("v_rmse"))
-                row[f"w_rmse_{h}s"] = _num(s.get("w_rmse"))
+                row[f"v_rmse_{h}s"] = number_or_nan(s.get("v_rmse"))
+                row[f"w_rmse_{h}s"] = number_or_nan(s.get("w_rmse"))
                 row[f"diverged_{h}s"] = int(s.get("diverged", 0) or 0)
             rows.append(row)
     return rows
 
 
-def _num(value) -> float:
-    return math.nan if value is None else float(value)
 
 
 def command(cfg) -> str:

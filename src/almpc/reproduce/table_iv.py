@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from almpc.io import number_or_nan
+
 HORIZON = "0.1"  # [s] the horizon whose RMSE the section's rows and claims use
 HORIZONS = "0.1,0.5"
 # Table IV: trajectory -> (vdot_max [m/s^2], wdot_max [rad/s^2], v RMSE continuous, v RMSE discrete,
@@ -112,11 +114,9 @@ def run_table_iv(cfg, engine, log: list) -> list[dict]:
                "crash_reason": r.crash_reason, "vdot_max": dv, "wdot_max": dw}
         for model, by_h in groups.get(setup.reference, {}).items():
             s = by_h.get(HORIZON, {})
-            row[f"v_rmse_{model}"] = _num(s.get("v_rmse"))
-            row[f"w_rmse_{model}"] = _num(s.get("w_rmse"))
+            row[f"v_rmse_{model}"] = number_or_nan(s.get("v_rmse"))
+            row[f"w_rmse_{model}"] = number_or_nan(s.get("w_rmse"))
         rows.append(row)
     return rows
 
 
-def _num(value) -> float:
-    return float("nan") if value is None else float(value)
