@@ -82,6 +82,9 @@ def test_the_default_faults_leave_out_what_the_learner_cannot_take():
             faults.faults_for(learner, ["nan_burst", "lr_shock:factor=10"])
         assert soak.soak_faults(learner) == tuple(f for f in soak.SOAK_FAULTS if f != "lr_shock")
     assert soak.soak_faults("sgd") == soak.SOAK_FAULTS
+    assert paper.ExperimentConfig(out="unused").flown_learner == paper.PAPER_LEARNER == "sgd"
+    assert paper.ExperimentConfig(out="unused", learner="kalman", options={"learner": "rls"}).flown_learner \
+        == "rls"  # --options wins, as the flights' ActiveLearningOptions take it
     cfg = paper.ExperimentConfig(out="unused", seeds=1, learner="kalman",
                                  params={"faults": ("lr_shock",), "references": ("hover",)})
     with pytest.raises(ValueError, match="--faults: lr_shock"):

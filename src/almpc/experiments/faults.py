@@ -112,7 +112,7 @@ def run_faults(cfg, faults=None, references=FAULT_REFERENCES, workers: int = 1,
     bad = [r for r in references if r not in ("hover", "circle")]
     if bad:
         raise ValueError(f"references: expected hover and/or circle, got {bad}")
-    faults = faults_for(cfg.options.get("learner") or cfg.learner or paper.PAPER_LEARNER, faults)
+    faults = faults_for(cfg.flown_learner, faults)
     controllers = paper._controllers(cfg, PAPER_CONTROLLERS)
     combos = list(fault_cells(faults, references, controllers))
     duration = cfg.duration or FAULT_DURATION_S

@@ -103,6 +103,12 @@ class ExperimentConfig:
         if self.learner is not None and self.learner not in LEARNERS:
             raise ValueError(f"learner: expected one of {LEARNERS}, got {self.learner!r}")
 
+    @property
+    def flown_learner(self) -> str:
+        """The online learner the flights fly: ``options["learner"]``, else ``learner``, else
+        :data:`PAPER_LEARNER`."""
+        return self.options.get("learner") or self.learner or PAPER_LEARNER
+
 
 def counter_columns(counters: dict) -> dict:
     """The :data:`COUNTER_COLUMNS` of one flight's counters."""
@@ -443,7 +449,7 @@ def run_hyperparams(cfg: ExperimentConfig, batch_sizes=PAPER_BATCH_SIZES, learni
     from almpc.trajectories import get_reference
 
     batch_sizes, learning_rates, loops = _check_grid(batch_sizes, learning_rates, loops)
-    learner = cfg.options.get("learner") or cfg.learner or PAPER_LEARNER
+    learner = cfg.flown_learner
     if learner != "sgd":  # the grid's B and lr are SGD's: another learner would fly one cell N times
         raise ValueError(f"--learner: the hyperparams grid varies the sgd learner's batch size and learning "
                          f"rate; the {learner} learner uses neither, got {learner!r}")

@@ -174,7 +174,7 @@ def run_soak(cfg, minutes: float = 3.0, fault_every: float = FAULT_EVERY_S, faul
         raise ValueError(f"minutes: expected > 0, got {minutes}")
     duration = 60.0 * minutes
     learner = cfg.learner or PAPER_LEARNER
-    faults = soak_faults(cfg.options.get("learner") or learner, faults)  # (as experiment faults reads it)
+    faults = soak_faults(cfg.flown_learner, faults)
     schedule = fault_schedule(cfg.seed, duration, fault_every, faults)
     options = {**cfg.options} if cfg.guard else {**cfg.options, "guard_rails": False}
     setup = FlightSetup("adaptive", schedule_scenario(schedule), reference, duration=duration, seed=cfg.seed,
