@@ -69,7 +69,8 @@ def test_the_rule_summary_scores_ratios_to_the_identified_model_fold_by_fold(tmp
     from almpc.evaluation.lofo_rule import markdown, summary
 
     def h(v, w):
-        return {"v_error_norm": v, "w_error_norm": w, "diverged": 0}
+        return {"p_error_norm": v / 10, "v_error_norm": v, "w_error_norm": w, "attitude_error_rad": w / 10,
+                "diverged": 0}
 
     evals = {("a", 0): {"heading": (1.0, 2.0), "physics_identified": (2.0, 4.0)},
              ("a", 1): {"heading": (2.0, 2.0)},
@@ -79,6 +80,9 @@ def test_the_rule_summary_scores_ratios_to_the_identified_model_fold_by_fold(tmp
         (tmp_path / fold).mkdir(exist_ok=True)
         body = {"seed": seed, "models": {m: {"0.1": h(*vw), "0.5": h(*vw)} for m, vw in models.items()}}
         (tmp_path / fold / f"eval_s{seed}.json").write_text(json.dumps(body))
+        # the pooled RMSE files of the same rounds: w RMSE at 1.0 s = the 0.5 s error norm + 1
+        rmse = {m: {"1.0": {"v_rmse": vw[0], "w_rmse": vw[1] + 1, "diverged": seed}} for m, vw in models.items()}
+        (tmp_path / fold / f"rmse_s{seed}.json").write_text(json.dumps({"seed": seed, "models": rmse}))
     out = summary(tmp_path)
     score = out["models"]["heading"]["score"]
     # seed 0: fold a ratios 0.5, 0.5 -> 0.5; fold b 1, 1 -> 1; mean 0.75. seed 1: a (1 + 0.5)/2 = 0.75,
@@ -91,6 +95,16 @@ def test_the_rule_summary_scores_ratios_to_the_identified_model_fold_by_fold(tmp
     assert rows[0].startswith("| heading | 2 | 2 | 2.2500 ± 0.2500 |")
     assert rows[1].startswith("| physics_identified | 1 | 2 |")
     assert out["models"]["heading"]["w_ratio_physics_identified@0.5"]["seeds"] == {"0": 0.75, "1": 1.25}
+    assert out["models"]["heading"]["attitude_error_rad@0.1"]["seeds"] == {"0": 0.25, "1": 0.4}
+    assert out["models"]["heading"]["w_rmse@1.0"]["seeds"] == {"0": 3.5, "1": 5.0}
+    assert out["models"]["heading"]["rmse_diverged@1.0"]["seeds"] == {"0": 0.0, "1": 1.0}
+    full = markdown(out).splitlines()
+    header = next(line for line in full if line.startswith("| model | flies |"))
+    def split(line):
+        return [c.strip() for c in line.strip("| ").split(" | ")]
+
+    cells = dict(zip(split(header), split(full[full.index(header) + 2]), strict=True))
+    assert cells["model"] == "heading" and cells["w_rmse@1.0"] == "4.25" and cells["flies"] == "yes"
 
 
 def test_bad_kinds_is_one_line_naming_the_option_before_any_work(tmp_path, capsys):

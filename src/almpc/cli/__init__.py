@@ -34,6 +34,7 @@ COMMAND_MODULES = (
     "sim",
     "collect",
     "train",
+    "ensemble",
     "evaluate_prediction",
     "identify",
     "fly",

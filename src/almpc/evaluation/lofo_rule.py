@@ -35,6 +35,8 @@ from .lofo import almpc, families_in, link_folder
 COMMON = ("--vehicle", "crazyflie", "--dt", "0.01", "--no-progress")
 SHIPPED_RECIPE = ("--frame", "heading", "--loss", "cauchy", "--loss-scale", "1")
 ONE_STEP_BUDGET = ("--epochs", "10", "--patience", "4")
+LONGER_BUDGET = ("--epochs", "300", "--patience", "30")  # the shipped model's
+LSTM_RECIPE = ("--hidden", "64", "--history", "10", "--rollout-steps", "50", "--window-stride", "20")
 # name -> (kind, train options, flies: the MPC can fly it); seeds and order: ROUNDS.
 CANDIDATES = {
     "heading": ("discrete", (*SHIPPED_RECIPE, *ONE_STEP_BUDGET), True),
@@ -44,9 +46,16 @@ CANDIDATES = {
     "plain": ("discrete", ONE_STEP_BUDGET, True),
     "residual_physics": ("residual_physics", ONE_STEP_BUDGET, False),
     "continuous": ("continuous", ONE_STEP_BUDGET, False),
-    "lstm": ("lstm", ("--hidden", "64", "--history", "10", "--rollout-steps", "50", "--window-stride", "20",
-                      "--epochs", "2", "--patience", "2"), False),
+    "lstm": ("lstm", (*LSTM_RECIPE, "--epochs", "2", "--patience", "2"), False),
+    # second round (docs: "Second round")
+    "quat_raw": ("discrete", (*SHIPPED_RECIPE, *ONE_STEP_BUDGET, "--quaternion-output", "raw"), False),
+    "heading_long": ("discrete", (*SHIPPED_RECIPE, *LONGER_BUDGET), True),
+    "residual_physics_long": ("residual_physics", LONGER_BUDGET, False),
+    "lstm_long": ("lstm", (*LSTM_RECIPE, "--epochs", "50", "--patience", "5"), False),
 }
+# name -> (member candidate, seed of the draw -> the members' seeds): built, not trained
+# (almpc.models.ensemble.merge_discrete), flyable as one network.
+ENSEMBLES = {"ensemble": ("heading", {0: (0, 1), 1: (2, 3)})}
 
 # The order the work is done in, each round over every fold before the next: both seeds of the two
 # flyable candidates (the rule's choice; the references in "s0"), the motor-state candidate and the
@@ -54,16 +63,30 @@ CANDIDATES = {
 # rounds). (tag, seed, models).
 ROUNDS = (("s0", 0, ("heading", "rollout")), ("s1", 1, ("heading", "rollout")),
           ("m0", 0, ("motor", "continuous")), ("m1", 1, ("motor",)),
-          ("b0", 0, ("plain", "residual_physics", "lstm")))
+          ("b0", 0, ("plain", "residual_physics", "lstm")),
+          # second round: the longer budgets first (they take the most time), then the new candidates
+          ("L0", 0, ("heading_long", "residual_physics_long", "lstm_long")),
+          ("h2", 2, ("heading",)), ("h3", 3, ("heading",)),
+          ("q0", 0, ("quat_raw",)), ("q1", 1, ("quat_raw",)),
+          ("e0", 0, ("ensemble",)), ("e1", 1, ("ensemble",)))
 IDENTIFY = ("--refine-horizon", "0", "--delays", "0.04", "--time-constants", "0,0.03",
             "--max-samples", "20000")
 START_EVERY = 10  # every 10th window start (all rows: the benchmark's metric; see docs)
 HORIZONS = ("0.1", "0.5")
+# the pooled RMSE's horizons (1.0 s: the MPC's horizon; the NanoBench metric stops at 0.5 s)
+RMSE_HORIZONS = (0.1, 0.5, 1.0)
+NORMS = ("p_error_norm", "v_error_norm", "w_error_norm", "attitude_error_rad")
 
 
 def _train(name: str, seed: int, fold: Path, train_dir: Path, identified: Path, log) -> Path:
-    kind, options, _ = CANDIDATES[name]
     path = fold / f"{name}_s{seed}.npz"
+    if name in ENSEMBLES:
+        member, draws = ENSEMBLES[name]
+        members = [_train(member, s, fold, train_dir, identified, log) for s in draws[seed]]
+        if not path.is_file():
+            almpc("ensemble", *map(str, members), "--out", str(path), log=log)
+        return path
+    kind, options, _ = CANDIDATES[name]
     if path.is_file():
         return path
     resume = ("--resume",) if path.with_name(path.name + ".ckpt").is_file() else ()
@@ -80,7 +103,7 @@ def _predictor(name: str, path: Path):
     )
     from almpc.models.files import load_model
 
-    kind = CANDIDATES[name][0]
+    kind = "discrete" if name in ENSEMBLES else CANDIDATES[name][0]
     model = load_model(path, vehicle="crazyflie", kind=kind)
     adapters = {"continuous": ContinuousModelPredictor, "lstm": HistoryModelPredictor}
     adapter = adapters.get(kind, DiscreteModelPredictor)
@@ -89,16 +112,11 @@ def _predictor(name: str, path: Path):
 
 def _evaluate(tag: str, seed: int, names, fold: Path, flights: list, identified: Path, log) -> None:
     from almpc.evaluation.error_norms import evaluate_error_norms
-    from almpc.evaluation.prediction import ConstantVelocityPredictor, IdentifiedPhysicsPredictor
-    from almpc.learning.identification import load_identified
 
     out = fold / f"eval_{tag}.json"
     if out.is_file():
         return
-    predictors = {n: _predictor(n, fold / f"{n}_s{seed}.npz") for n in names}
-    if tag == "s0":
-        predictors["physics_identified"] = IdentifiedPhysicsPredictor(load_identified(identified))
-        predictors["constant_velocity"] = ConstantVelocityPredictor()
+    predictors = {n: _predictor(n, fold / f"{n}_s{seed}.npz") for n in names} | _references(tag, identified)
     t0 = time.perf_counter()
     ev = evaluate_error_norms(predictors, flights, 50, step_s=0.01, start_every=START_EVERY)
     pooled = ev.pooled()
@@ -106,6 +124,34 @@ def _evaluate(tag: str, seed: int, names, fold: Path, flights: list, identified:
               "models": {m: {h: pooled[m][h] for h in HORIZONS} for m in pooled}}
     out.write_text(dumps_strict(result, indent=1))
     log(f"  evaluated {fold.name} {tag}: {len(predictors)} models, {time.perf_counter() - t0:.0f} s")
+
+
+def _evaluate_rmse(tag: str, seed: int, names, fold: Path, flights: list, identified: Path, log) -> None:
+    """The project's pooled RMSE (windows every 0.1 s) of the round's models at :data:`RMSE_HORIZONS`."""
+    from almpc.evaluation.tables import evaluate
+
+    out = fold / f"rmse_{tag}.json"
+    if out.is_file():
+        return
+    predictors = {n: _predictor(n, fold / f"{n}_s{seed}.npz") for n in names} | _references(tag, identified)
+    t0 = time.perf_counter()
+    ev = evaluate(predictors, flights, RMSE_HORIZONS, stride_s=0.1, step_s=0.01)
+    keep = ("v_rmse", "w_rmse", "windows", "diverged", "windows_total")
+    pooled = {m: {h: {k: s[k] for k in keep} for h, s in hs.items()} for m, hs in ev.pooled().items()}
+    result = {"seed": seed, "flights": len(flights), "stride_s": 0.1, "skipped": ev.skipped, "models": pooled}
+    out.write_text(dumps_strict(result, indent=1))
+    log(f"  pooled RMSE {fold.name} {tag}: {len(predictors)} models, {time.perf_counter() - t0:.0f} s")
+
+
+def _references(tag: str, identified: Path) -> dict:
+    """The fold's reference predictors, evaluated once (with the first round, ``s0``)."""
+    from almpc.evaluation.prediction import ConstantVelocityPredictor, IdentifiedPhysicsPredictor
+    from almpc.learning.identification import load_identified
+
+    if tag != "s0":
+        return {}
+    return {"physics_identified": IdentifiedPhysicsPredictor(load_identified(identified)),
+            "constant_velocity": ConstantVelocityPredictor()}
 
 
 def run(data: Path, out: Path, families: list[str] | None, log) -> bool:
@@ -140,15 +186,18 @@ def run(data: Path, out: Path, families: list[str] | None, log) -> bool:
                       str(identified), *IDENTIFY, log=log)
             for name in names:
                 _train(name, seed, fold, train_data, identified, log)
-            if not (fold / f"eval_{tag}.json").is_file():
-                _evaluate(tag, seed, names, fold, select_groups(loaded(), [family]), identified, log)
+            for evaluate, prefix in ((_evaluate, "eval"), (_evaluate_rmse, "rmse")):
+                if not (fold / f"{prefix}_{tag}.json").is_file():
+                    evaluate(tag, seed, names, fold, select_groups(loaded(), [family]), identified, log)
     return True
 
 
 def summary(out: Path) -> dict:
-    """Per model and horizon: v and w error norms per fold and seed, the fold mean per seed, the mean
-    and spread over seeds, and the rule's score (the mean ratio to physics_identified over v, w at
-    0.1 and 0.5 s, each fold weighted equally)."""
+    """Per model: every quantity per fold and seed, the fold mean per seed, the mean and spread over
+    seeds, and the rule's score (the mean ratio to physics_identified over v, w at 0.1 and 0.5 s,
+    each fold weighted equally). Quantities: the NanoBench norms (:data:`NORMS`) at
+    :data:`HORIZONS` (``"v_error_norm@0.5"``), their ratios to the references, the diverged windows,
+    and where evaluated the pooled RMSE at :data:`RMSE_HORIZONS` (``"w_rmse@1.0"``)."""
     folds = sorted(p.parent.name for p in out.glob("*/eval_s0.json"))
     rows: dict = {}
     for fold in folds:
@@ -159,40 +208,60 @@ def summary(out: Path) -> dict:
                 r = rows.setdefault(model, {}).setdefault(ev["seed"], {})
                 ratios = []
                 for h in HORIZONS:
-                    for q in ("v_error_norm", "w_error_norm"):
+                    for q in NORMS:
                         r.setdefault(f"{q}@{h}", {})[fold] = hs[h][q]
+                    for q in ("v_error_norm", "w_error_norm"):
                         ratios.append(hs[h][q] / ref["physics_identified"][h][q])
                         for other in (o for o in ("physics_identified", "constant_velocity") if o in ref):
                             r.setdefault(f"{q[0]}_ratio_{other}@{h}", {})[fold] = hs[h][q] / ref[other][h][q]
                     r.setdefault(f"diverged@{h}", {})[fold] = hs[h]["diverged"]
                 r.setdefault("score", {})[fold] = float(np.mean(ratios))
+        for ev_path in sorted((out / fold).glob("rmse_*.json")):
+            ev = json.loads(ev_path.read_text())
+            for model, hs in ev["models"].items():
+                r = rows.setdefault(model, {}).setdefault(ev["seed"], {})
+                for h, s in hs.items():
+                    for q in ("v_rmse", "w_rmse", "diverged"):
+                        r.setdefault(f"{'rmse_diverged' if q == 'diverged' else q}@{h}", {})[fold] = s[q]
     table = {}
     for model, seeds in rows.items():
         # only the folds every seed of the model has (a study cut short may lack some)
-        common = sorted(set.intersection(*(set(d["score"]) for d in seeds.values())))
-        per_seed = {s: {k: float(np.mean([v[f] for f in common])) for k, v in d.items()}
+        common = sorted(set.intersection(*(set(d.get("score", {})) for d in seeds.values())))
+        keys = sorted(set.intersection(*(set(d) for d in seeds.values())))
+        per_seed = {s: {k: (float(np.mean([d[k][f] for f in common])) if all(f in d[k] for f in common)
+                            else float("nan")) for k in keys}
                     for s, d in seeds.items()}
-        keys = next(iter(per_seed.values())).keys()
         table[model] = {k: {"mean": float(np.mean([p[k] for p in per_seed.values()])),
                             "std_over_seeds": float(np.std([p[k] for p in per_seed.values()])),
                             "seeds": {str(s): p[k] for s, p in per_seed.items()}} for k in keys}
         table[model]["per_fold"] = {str(s): d for s, d in seeds.items()}
         table[model]["folds"] = common
-        table[model]["flies"] = CANDIDATES[model][2] if model in CANDIDATES else False
+        table[model]["flies"] = model in ENSEMBLES or (CANDIDATES[model][2] if model in CANDIDATES else False)
     return {"folds": folds, "models": table}
 
 
 def markdown(result: dict) -> str:
+    """The rule's table (v, w at 0.1 and 0.5 s, the score), then every quantity of every model."""
     cols = [f"{q}@{h}" for h in HORIZONS for q in ("v_error_norm", "w_error_norm")]
     names = [c.replace("_error_norm", "").replace("@", " ") + " s" for c in cols]
     head = "| model | seeds | folds | " + " | ".join(names)
     lines = [head + " | score (ratio to identified) |", "|" + "---|" * (4 + len(cols))]
-    order = sorted(result["models"], key=lambda m: result["models"][m]["score"]["mean"])
+    models = result["models"]
+    order = sorted((m for m in models if "score" in models[m]), key=lambda m: models[m]["score"]["mean"])
     for m in order:
-        r = result["models"][m]
+        r = models[m]
         cells = [f"{r[c]['mean']:.4f} ± {r[c]['std_over_seeds']:.4f}" for c in cols]
         lines.append(f"| {m} | {len(r['score']['seeds'])} | {len(r['folds'])} | " + " | ".join(cells)
                      + f" | {r['score']['mean']:.4f} ± {r['score']['std_over_seeds']:.4f} |")
+    full = [f"{q}@{h}" for h in HORIZONS for q in NORMS] + [
+        f"{q}@{h}" for h in map(str, RMSE_HORIZONS) for q in ("v_rmse", "w_rmse")]
+    lines += ["", "Every quantity (fold mean, mean over seeds; NanoBench norms p [m], v [m/s], w [rad/s], "
+              "attitude [rad]; pooled RMSE v, w; 'n/a' where not evaluated):", "",
+              "| model | flies | " + " | ".join(full) + " |", "|" + "---|" * (2 + len(full))]
+    for m in order:
+        r = models[m]
+        cells = [f"{r[c]['mean']:.4g}" if c in r and np.isfinite(r[c]["mean"]) else "n/a" for c in full]
+        lines.append(f"| {m} | {'yes' if r['flies'] else 'no'} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
