@@ -72,6 +72,11 @@ def test_blowup_windows_are_counted_and_the_finite_ones_stay_exact():
         assert (s.diverged, s.windows, s.windows_total) == (len(bad), total - len(bad), total)
         np.testing.assert_array_equal(ev.errors["blowup"][0][str(h)].diverged_starts, bad)
         assert s.v_rmse == 0.0 and s.w_rmse == 0.0  # the finite windows are exact: nothing leaked in
+    named = ev.diverged_windows()["blowup"]  # each window by flight and start, per horizon
+    for h, H in (("0.1", 10), ("0.5", 50)):
+        assert [r["start_row"] for r in named[h]] == _diverged_starts(H)
+        assert all(r["flight"] == "line" and r["start_s"] == pytest.approx(r["start_row"] * DT)
+                   for r in named[h])
     pooled = ev.pooled()["blowup"]["0.5"]  # what the JSON carries
     assert pooled["diverged"] == 9 and pooled["windows"] == 6 and pooled["windows_total"] == 15
     json.dumps(ev.pooled(), allow_nan=False)  # strict JSON: no NaN, no inf
@@ -136,6 +141,9 @@ def test_cli_json_and_text_show_divergence(tmp_path, capsys, monkeypatch):
     assert result["wins"]["0.5"]["windows_compared"] == 3
     assert "diverged" in result["definition"]
     assert "warning: discrete diverged in 9 of 15 windows at 0.5 s" in err
+    starts = [r["start_row"] for r in result["diverged_windows"]["discrete"]["0.5"]]
+    assert starts == _diverged_starts(50) and "constant_velocity" not in result["diverged_windows"]
+    assert "discrete: diverged windows: line from 0.60 s, line from 0.70 s" in err and "and 4 more" in err
     assert main(argv + ["--quiet"]) == 0
     out = capsys.readouterr().out
     assert "diverged in 9 of 15 windows" in out and "over the 3 windows where both are finite" in out

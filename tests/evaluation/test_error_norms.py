@@ -96,6 +96,20 @@ def test_diverged_windows_are_counted_per_horizon_and_left_out():
     json.dumps(ev.pooled(), allow_nan=False)
 
 
+def test_every_diverged_window_is_named_once_with_its_first_bad_step():
+    flight = constant_velocity_flight((1.0, 0, 0), (0, 0, 0), T=200, name="line")
+    ev = evaluate_error_norms({"blowup": BlowUp("blowup", 1.005)}, [flight], steps=50)
+    rows = ev.diverged_windows()["blowup"]
+    # window k first feeds p_x > 1.005 into step j = max(0, 101 - k), so its first bad step is
+    # h0 = max(1, 102 - k); it is one of the flight's windows at h0 when k + h0 <= 199 and h0 <= 50
+    first = {k: max(1, 102 - k) for k in range(200)}
+    expect = [(k, h0) for k, h0 in first.items() if h0 <= 50 and k + h0 <= 199]
+    assert [(r["start_row"], round(r["diverged_at_s"] / DT)) for r in rows] == expect
+    assert rows[0] == {"flight": "line", "group": rows[0]["group"], "start_row": 52,
+                       "start_s": pytest.approx(52 * DT), "diverged_at_s": pytest.approx(50 * DT)}
+    assert ev.diverged_windows().get("cv") is None
+
+
 def test_no_window_gives_none_not_nan():
     flight = constant_velocity_flight((0, 0, 0), (0, 0, 0), T=30)
     ev = evaluate_error_norms({"cv": ConstantVelocityPredictor()}, [flight], steps=50)

@@ -81,7 +81,8 @@ def test_the_rule_summary_scores_ratios_to_the_identified_model_fold_by_fold(tmp
         body = {"seed": seed, "models": {m: {"0.1": h(*vw), "0.5": h(*vw)} for m, vw in models.items()}}
         (tmp_path / fold / f"eval_s{seed}.json").write_text(json.dumps(body))
         # the pooled RMSE files of the same rounds: w RMSE at 1.0 s = the 0.5 s error norm + 1
-        rmse = {m: {"1.0": {"v_rmse": vw[0], "w_rmse": vw[1] + 1, "diverged": seed}} for m, vw in models.items()}
+        rmse = {m: {"1.0": {"v_rmse": vw[0], "w_rmse": vw[1] + 1, "diverged": seed}}
+                for m, vw in models.items()}
         (tmp_path / fold / f"rmse_s{seed}.json").write_text(json.dumps({"seed": seed, "models": rmse}))
     out = summary(tmp_path)
     score = out["models"]["heading"]["score"]

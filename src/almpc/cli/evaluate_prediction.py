@@ -28,7 +28,9 @@ the mean over windows of the error's Euclidean norm at step h (the attitude: the
 compared sample and the 3 components (the component RMSE = RMS error norm / sqrt 3, the paper's).
 A window whose prediction is non-finite or passes |v| > 100 m/s or |w| > 100 rad/s is counted as
 ``diverged`` (per model and horizon, ``windows_total = windows + diverged``) and left out of the
-statistics; the tables then read "diverged in k of n windows". ``wins`` (discrete against
+statistics; the tables then read "diverged in k of n windows", and ``diverged_windows`` names
+each one (RMSE: ``{model: {horizon: [{"flight", "group", "start_row", "start_s"}]}}``; NanoBench
+metric: ``{model: [{..., "diverged_at_s"}]}``), the first few also on stderr. ``wins`` (discrete against
 continuous) compares only the windows where both are finite and says how many. Progress and
 warnings go to stderr. Exit code 0 when at least one model was evaluated on at least one window,
 1 otherwise, 2 on bad input.
@@ -44,6 +46,7 @@ from almpc.io import dumps_strict
 
 LEARNED_KINDS = ("discrete", "continuous")  # shipped: evaluated by default
 BASELINE_KINDS = ("residual_physics", "lstm")  # evaluated when --models names them (almpc train --kind)
+WINDOWS_SHOWN = 5  # diverged windows named on stderr per model (all of them are in the JSON)
 
 
 def register(sub) -> None:
@@ -163,13 +166,13 @@ def _rmse_part(args, predictors: dict, flights: list, step_s: float, horizons: l
     _warn_skipped(args, evaluation.skipped)
     pooled = evaluation.pooled()
     evaluated = {m: v for m, v in pooled.items() if any(h["windows"] for h in v.values())}
-    _warn_diverged(args, pooled)
+    _warn_diverged(args, pooled, windows=evaluation.diverged_windows())
     compare = "discrete" in evaluated and "continuous" in evaluated
     wins = {horizon_key(h): win_counts(evaluation, h) for h in horizons} if compare else {}
     part = {"horizons": [horizon_key(h) for h in horizons], "stride_s": args.stride,
             "definition": POOLED_DEFINITION, "models": evaluated, "wins": wins,
             "per_group": evaluation.per_group(), "per_flight": evaluation.per_flight(),
-            "skipped": evaluation.skipped}
+            "skipped": evaluation.skipped, "diverged_windows": evaluation.diverged_windows()}
     lines = [format_table(evaluation)] + [format_wins(evaluation, h) for h in (horizons if compare else ())]
     return evaluation, part, lines
 
@@ -189,11 +192,13 @@ def _nanobench_part(args, predictors: dict, flights: list, step_s: float):
     pooled = ev.pooled()
     evaluated = {m: v for m, v in pooled.items() if any(h["windows"] for h in v.values())}
     table = {ev.key(h) for h in TABLE_STEPS}
+    diverged = ev.diverged_windows()
     _warn_diverged(args, {m: {h: s for h, s in v.items() if h in table} for m, v in pooled.items()},
-                   " (nanobench metric)")
+                   " (nanobench metric)", windows={m: {"any": rows} for m, rows in diverged.items()})
     part = {"horizons": [ev.key(h) for h in range(1, NANOBENCH_STEPS + 1)], "steps": NANOBENCH_STEPS,
             "definition": DEFINITION, "models": evaluated,
-            "per_group": ev.per_group(), "per_flight": ev.per_flight(), "skipped": ev.skipped}
+            "per_group": ev.per_group(), "per_flight": ev.per_flight(), "skipped": ev.skipped,
+            "diverged_windows": diverged}
     return part, [format_error_norms(ev)]
 
 
@@ -202,12 +207,21 @@ def _warn_skipped(args, skipped: dict) -> None:
         _warn(args, f"warning: {name} skipped on {len(reasons)} flights, e.g. {reasons[0]}", force=True)
 
 
-def _warn_diverged(args, pooled: dict, what: str = "") -> None:
+def _warn_diverged(args, pooled: dict, what: str = "", windows: dict | None = None) -> None:
+    """One warning per model and horizon with diverged windows, then the model's first few windows by
+    name (every one is in the JSON's ``diverged_windows``)."""
     for m, by_h in pooled.items():
         for h, s in by_h.items():
             if s["diverged"]:
                 _warn(args, f"warning: {m} diverged in {s['diverged']} of {s['windows_total']} windows "
                       f"at {h} s{what}", force=True)
+        rows = [r for rows in (windows or {}).get(m, {}).values() for r in rows]
+        seen = list({(r["flight"], r["start_row"]): r for r in rows}.values())
+        if seen:
+            shown = ", ".join(f"{r['flight']} from {r['start_s']:.2f} s" for r in seen[:WINDOWS_SHOWN])
+            more = f" and {len(seen) - WINDOWS_SHOWN} more" if len(seen) > WINDOWS_SHOWN else ""
+            _warn(args, f"  {m}: diverged windows{what}: {shown}{more} (all in the JSON's diverged_windows)",
+                  force=True)
 
 
 def build_predictors(vehicle, args) -> tuple[dict, dict, dict]:

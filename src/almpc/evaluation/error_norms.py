@@ -31,7 +31,7 @@ from almpc.data.flightlog import FlightLog
 from almpc.systems.state import P, Q, V, W
 
 from .rollout import DIVERGED_V, DIVERGED_W, rollout, window_starts
-from .tables import bind_all, evaluation_step, flight_group, horizon_key
+from .tables import bind_all, evaluation_step, flight_group, horizon_key, window_record
 
 NANOBENCH_STEPS = 50  # h = 1..50 steps of 10 ms: the benchmark's 0.01 .. 0.5 s
 TABLE_STEPS = (1, 10, 50)  # the horizons of the text table and of the per-flight JSON
@@ -55,11 +55,15 @@ class FlightErrorNorms:
         sums: ``(steps, 4)`` sums over the finite windows of :data:`QUANTITIES` (p, v, w, attitude).
         windows: ``(steps,)`` finite windows per horizon.
         diverged: ``(steps,)`` windows that diverged at some step ``1..h``.
+        diverged_starts: ``(d,)`` start rows of the windows that diverged at some step ``1..steps``.
+        diverged_first_step: ``(d,)`` the first step ``h`` (1-based) at which each of them had.
     """
 
     sums: np.ndarray
     windows: np.ndarray
     diverged: np.ndarray
+    diverged_starts: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
+    diverged_first_step: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, dtype=int))
 
 
 def attitude_angle(q_pred: np.ndarray, q_true: np.ndarray) -> np.ndarray:
@@ -95,8 +99,10 @@ def flight_error_norms(predictor, t: np.ndarray, x: np.ndarray, u: np.ndarray, d
         bad |= np.linalg.norm(pred[:, 1:, V], axis=-1) > DIVERGED_V
         bad |= np.linalg.norm(pred[:, 1:, W], axis=-1) > DIVERGED_W
     bad = np.logical_or.accumulate(bad, axis=1)  # (n, steps): diverged at some step 1..h
+    in_flight_at = np.zeros_like(bad)  # (n, steps): the window's h steps lie in the flight
     for h in range(1, steps + 1):
         in_flight = np.isin(starts, window_starts(t, x, u, dt, h * compare_every, 1))
+        in_flight_at[:, h - 1] = in_flight
         ok = in_flight & ~bad[:, h - 1]
         diverged[h - 1] = int(np.sum(in_flight & bad[:, h - 1]))
         windows[h - 1] = int(ok.sum())
@@ -107,7 +113,12 @@ def flight_error_norms(predictor, t: np.ndarray, x: np.ndarray, u: np.ndarray, d
                        np.linalg.norm(p[:, V] - truth[:, V], axis=-1).sum(),
                        np.linalg.norm(p[:, W] - truth[:, W], axis=-1).sum(),
                        attitude_angle(p[:, Q], truth[:, Q]).sum()]
-    return FlightErrorNorms(sums, windows, diverged)
+    # each diverged window once, with its first bad step (a window that would only diverge past the
+    # end of the flight is not one of the flight's windows at that horizon)
+    first = np.argmax(bad, axis=1)
+    listed = bad[:, -1] & in_flight_at[np.arange(starts.size), first]
+    return FlightErrorNorms(sums, windows, diverged, starts[listed].astype(int),
+                            (first[listed] + 1).astype(int))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -138,6 +149,19 @@ class ErrorNormEvaluation:
         sums = sum((f.sums[h - 1] for f in parts), np.zeros(len(QUANTITIES)))
         out = {q: (float(f"{s / n:.6g}") if n else None) for q, s in zip(QUANTITIES, sums, strict=True)}
         return out | {"windows": n, "diverged": d, "windows_total": n + d, "steps": h}
+
+    def diverged_windows(self) -> dict:
+        """Every window that diverged within ``steps``: ``{model: [{"flight", "group", "start_row",
+        "start_s", "diverged_at_s"}]}`` (``diverged_at_s``: the first compared step past the envelope
+        or non-finite, from the window's start), only models that have one."""
+        out: dict = {}
+        for m in self.model_names:
+            rows = [window_record(self.flights[i], k, diverged_at_s=round(int(h) * self.step_s, 9))
+                    for i, f in sorted(self.norms[m].items())
+                    for k, h in zip(f.diverged_starts, f.diverged_first_step, strict=True)]
+            if rows:
+                out[m] = rows
+        return out
 
     def pooled(self) -> dict:
         """``{model: {horizon_key: summary}}`` for every ``h = 1..steps``, over all flights."""

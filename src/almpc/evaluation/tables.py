@@ -73,6 +73,20 @@ class Evaluation:
             out.setdefault(flight_group(f), []).append(i)
         return out
 
+    def diverged_windows(self) -> dict:
+        """Every window that diverged, by name: ``{model: {horizon_key: [{"flight", "group",
+        "start_row", "start_s"}]}}`` (``start_s`` from the flight's first sample), only models and
+        horizons that have one."""
+        out: dict = {}
+        for m in self.model_names:
+            for h in self.horizons:
+                key = horizon_key(h)
+                rows = [window_record(self.flights[i], k) for i, e in sorted(self.errors[m].items())
+                        for k in e[key].diverged_starts]
+                if rows:
+                    out.setdefault(m, {})[key] = rows
+        return out
+
     # --- reports ---------------------------------------------------------------------------
     def pooled(self) -> dict:
         """``{model: {horizon_key: Summary dict}}`` over all flights."""
@@ -92,6 +106,12 @@ class Evaluation:
         return {g: {m: {horizon_key(h): _clean(self.summary(m, h, idx).as_dict()) for h in self.horizons}
                     for m in self.model_names}
                 for g, idx in self.groups().items()}
+
+
+def window_record(flight: FlightLog, start_row: int, **extra) -> dict:
+    """One window named so a reader can find it in the log: flight, group, start row and time [s]."""
+    return {"flight": flight.name, "group": flight_group(flight), "start_row": int(start_row),
+            "start_s": round(float(flight.t[start_row] - flight.t[0]), 6), **extra}
 
 
 def evaluation_step(predictors: dict, flights: list[FlightLog]) -> float:
