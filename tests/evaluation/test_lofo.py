@@ -61,12 +61,9 @@ def test_markdown_table_shows_diverged_windows_not_their_value():
     assert row[8] == "diverged in 15 of 400 windows; finite 385: 0.900"
 
 
-def test_the_rule_summary_scores_ratios_to_the_identified_model_fold_by_fold(tmp_path):
-    """Two folds, two seeds: the score is the mean of the v/w ratios at 0.1 and 0.5 s to the fold's
-    physics_identified, folds weighted equally, then the mean and std over seeds (hand computed)."""
+def _rule_evaluations(tmp_path):
+    """Two folds, two seeds of the rule's evaluation files (NanoBench norms and pooled RMSE)."""
     import json
-
-    from almpc.evaluation.lofo_rule import markdown, summary
 
     def h(v, w):
         return {"p_error_norm": v / 10, "v_error_norm": v, "w_error_norm": w, "attitude_error_rad": w / 10,
@@ -84,6 +81,14 @@ def test_the_rule_summary_scores_ratios_to_the_identified_model_fold_by_fold(tmp
         rmse = {m: {"1.0": {"v_rmse": vw[0], "w_rmse": vw[1] + 1, "diverged": seed}}
                 for m, vw in models.items()}
         (tmp_path / fold / f"rmse_s{seed}.json").write_text(json.dumps({"seed": seed, "models": rmse}))
+
+
+def test_the_rule_summary_scores_ratios_to_the_identified_model_fold_by_fold(tmp_path):
+    """Two folds, two seeds: the score is the mean of the v/w ratios at 0.1 and 0.5 s to the fold's
+    physics_identified, folds weighted equally, then the mean and std over seeds (hand computed)."""
+    from almpc.evaluation.lofo_rule import markdown, summary
+
+    _rule_evaluations(tmp_path)
     out = summary(tmp_path)
     score = out["models"]["heading"]["score"]
     # seed 0: fold a ratios 0.5, 0.5 -> 0.5; fold b 1, 1 -> 1; mean 0.75. seed 1: a (1 + 0.5)/2 = 0.75,
@@ -118,3 +123,13 @@ def test_bad_kinds_is_one_line_naming_the_option_before_any_work(tmp_path, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--kinds: expected a non-empty subset of ('discrete', 'continuous')" in err[0]
     assert not (out / "circle").exists()
+
+
+def test_the_rule_summary_through_almpc_study(tmp_path, capsys):
+    from almpc.cli import main
+
+    _rule_evaluations(tmp_path)
+    assert main(["study", "model_rule", "--data", str(tmp_path), "--out", str(tmp_path), "--summary"]) == 0
+    table = (tmp_path / "table.md").read_text()
+    assert table.splitlines()[2].startswith("| heading | 2 | 2 |") and "| model | flies |" in table
+    assert (tmp_path / "summary.json").is_file() and "| heading |" in capsys.readouterr().out

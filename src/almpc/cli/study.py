@@ -4,6 +4,7 @@
     almpc study lofo --data ../shared/data/nanobench --out runs/lofo      # leave-one-family-out
     almpc study losses_and_data_size losses --data DIR --out runs/losses
     almpc study output_form --epochs 40
+    almpc study model_rule --data ../shared/data/nanobench --out runs/lofo_rule   # the Crazyflie model's rule
     almpc study lofo --help                                               # a study's own options
 
 ARGS go to the study unchanged (each has its own --help). ``almpc reproduce`` runs the paper's
@@ -20,6 +21,7 @@ STUDIES = {
     "lofo": "almpc.evaluation.lofo",
     "losses_and_data_size": "almpc.experiments.studies.losses_and_data_size",
     "output_form": "almpc.experiments.studies.output_form",
+    "model_rule": "almpc.evaluation.lofo_rule",
 }
 
 
