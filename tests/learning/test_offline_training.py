@@ -158,7 +158,7 @@ def test_a_strided_rollout_loss_trains_on_every_nth_window(split):
     z, _, X, _ = _discrete_arrays(train_f, DT, config)
     np.testing.assert_array_equal(X, X_all[::3])
     np.testing.assert_array_equal(z, z_all[::3])
-    with pytest.raises(ValueError, match="window_stride: expected 1 unless the kind is lstm or discrete"):
+    with pytest.raises(ValueError, match="window_stride: expected 1 unless the kind is lstm, history_mlp"):
         TrainConfig(window_stride=3)  # a one-step discrete model has no windows to thin
 
 

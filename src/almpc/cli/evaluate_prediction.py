@@ -45,7 +45,9 @@ from pathlib import Path
 from almpc.io import dumps_strict
 
 LEARNED_KINDS = ("discrete", "continuous")  # shipped: evaluated by default
-BASELINE_KINDS = ("residual_physics", "lstm")  # evaluated when --models names them (almpc train --kind)
+# evaluated when --models names them (almpc train --kind)
+BASELINE_KINDS = ("residual_physics", "lstm", "history_mlp")
+HISTORY_KINDS = ("lstm", "history_mlp")  # read the log before each window
 WINDOWS_SHOWN = 5  # diverged windows named on stderr per model (all of them are in the JSON)
 
 
@@ -58,8 +60,8 @@ def register(sub) -> None:
                    help="NanoBench directory (CSV + metadata) or an almpc .parquet dataset")
     p.add_argument("--models", default=None,
                    help="learned model files, e.g. discrete=FILE,continuous=FILE,residual_physics=FILE,"
-                        "lstm=FILE (default: the shipped discrete and continuous ones; with --models, a "
-                        "shipped kind not listed is left out and reported missing)")
+                        "lstm=FILE,history_mlp=FILE (default: the shipped discrete and continuous ones; "
+                        "with --models, a shipped kind not listed is left out and reported missing)")
     p.add_argument("--horizons", default=None,
                    help="rollout horizons [s], comma-separated (default: one evaluation step, 0.1, 0.5, 1.0;"
                         " the step is the largest model step, 0.01 s at 100 Hz)")
@@ -251,7 +253,7 @@ def build_predictors(vehicle, args) -> tuple[dict, dict, dict]:
     for kind in (k for k in BASELINE_KINDS if k in files):
         model = load_model(files[kind], vehicle=vehicle.name, kind=kind)
         model_files[kind] = files[kind]
-        adapter = HistoryModelPredictor if kind == "lstm" else DiscreteModelPredictor
+        adapter = HistoryModelPredictor if kind in HISTORY_KINDS else DiscreteModelPredictor
         predictors[kind] = adapter(model, name=kind)
     predictors["physics"] = PhysicsPredictor(vehicle, substeps=args.physics_substeps,
                                              battery_compensation=args.battery_compensation)

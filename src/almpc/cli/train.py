@@ -21,7 +21,7 @@ import sys
 # the model package's casadi import.
 POSITION_UPDATES = ("euler", "trapezoid")
 FRAMES = ("world", "heading")  # = almpc.models.heading.FRAMES (tested)
-KINDS = ("discrete", "continuous", "residual_physics", "lstm")  # = almpc.learning.offline.KINDS (tested)
+KINDS = ("discrete", "continuous", "residual_physics", "lstm", "history_mlp")  # = offline.KINDS (tested)
 LSTM_DEFAULT_HORIZON = 50
 
 
@@ -45,7 +45,8 @@ def register(sub) -> None:
                    help="the paper's discrete-time model, the continuous-time (PI-MLP) baseline, or a "
                         "baseline of the field: residual_physics (an MLP learns the one-step residual of the "
                         "nominal rigid-body model) or lstm (an LSTM over --history logged steps, trained "
-                        "on the --rollout-steps rollout loss; docs/models.md)")
+                        "on the --rollout-steps rollout loss; docs/models.md); history_mlp: the discrete "
+                        "model that also reads the last --history body rates and inputs (prediction-only)")
     p.add_argument("--out", required=True, help="model file to write (.npz)")
     p.add_argument("--epochs", type=int, default=300, help="maximum epochs (the paper: 20000)")
     p.add_argument("--hidden", type=_hidden, default=(64, 32, 32), help="hidden layer widths")
@@ -69,9 +70,11 @@ def register(sub) -> None:
                    help="k >= 2 adds a k-step rollout loss; for --kind lstm the horizon of its rollout loss "
                         f"(0: {LSTM_DEFAULT_HORIZON}, the NanoBench metric's 0.5 s at 100 Hz)")
     p.add_argument("--history", type=int, default=10,
-                   help="--kind lstm: logged steps read before a prediction")
+                   help="--kind lstm: logged steps read before a prediction; --kind history_mlp: past body "
+                        "rates and inputs in the network's input")
     p.add_argument("--window-stride", type=int, default=1,
-                   help="--kind lstm, or discrete with --rollout-steps >= 2: train on every n-th window "
+                   help="--kind lstm or history_mlp, or discrete with --rollout-steps >= 2: train on "
+                        "every n-th window "
                         "(a budget knob)")
     p.add_argument("--rollout-weight", type=float, default=1.0)
     p.add_argument("--loss", choices=("mse", "huber", "cauchy"), default="mse",

@@ -52,6 +52,7 @@ CANDIDATES = {
     "heading_long": ("discrete", (*SHIPPED_RECIPE, *LONGER_BUDGET), True),
     "residual_physics_long": ("residual_physics", LONGER_BUDGET, False),
     "lstm_long": ("lstm", (*LSTM_RECIPE, "--epochs", "50", "--patience", "5"), False),
+    "history": ("history_mlp", ("--history", "5", *ONE_STEP_BUDGET), False),
 }
 # name -> (member candidate, seed of the draw -> the members' seeds): built, not trained
 # (almpc.models.ensemble.merge_discrete), flyable as one network.
@@ -68,7 +69,8 @@ ROUNDS = (("s0", 0, ("heading", "rollout")), ("s1", 1, ("heading", "rollout")),
           ("L0", 0, ("heading_long", "residual_physics_long", "lstm_long")),
           ("h2", 2, ("heading",)), ("h3", 3, ("heading",)),
           ("q0", 0, ("quat_raw",)), ("q1", 1, ("quat_raw",)),
-          ("e0", 0, ("ensemble",)), ("e1", 1, ("ensemble",)))
+          ("e0", 0, ("ensemble",)), ("e1", 1, ("ensemble",)),
+          ("H0", 0, ("history",)), ("H1", 1, ("history",)))
 IDENTIFY = ("--refine-horizon", "0", "--delays", "0.04", "--time-constants", "0,0.03",
             "--max-samples", "20000")
 START_EVERY = 10  # every 10th window start (all rows: the benchmark's metric; see docs)
@@ -105,7 +107,8 @@ def _predictor(name: str, path: Path):
 
     kind = "discrete" if name in ENSEMBLES else CANDIDATES[name][0]
     model = load_model(path, vehicle="crazyflie", kind=kind)
-    adapters = {"continuous": ContinuousModelPredictor, "lstm": HistoryModelPredictor}
+    adapters = {"continuous": ContinuousModelPredictor, "lstm": HistoryModelPredictor,
+                "history_mlp": HistoryModelPredictor}
     adapter = adapters.get(kind, DiscreteModelPredictor)
     return adapter(model, name=name)
 
@@ -154,8 +157,8 @@ def _references(tag: str, identified: Path) -> dict:
             "constant_velocity": ConstantVelocityPredictor()}
 
 
-def run(data: Path, out: Path, families: list[str] | None, log) -> bool:
-    """One pass over every fold; returns True when every output exists."""
+def run(data: Path, out: Path, families: list[str] | None, log, rounds: list[str] | None = None) -> bool:
+    """One pass over every fold (``rounds``: only the rounds of these tags); True when every output exists."""
     from almpc.data.flightlog import write_dataset
     from almpc.evaluation.data import load_evaluation_data, select_groups
 
@@ -168,7 +171,11 @@ def run(data: Path, out: Path, families: list[str] | None, log) -> bool:
             flights["all"] = load_evaluation_data(data, "crazyflie").flights
         return flights["all"]
 
-    for tag, seed, names in ROUNDS:
+    known = [r[0] for r in ROUNDS]
+    unknown = sorted(set(rounds or ()) - set(known))
+    if unknown:
+        raise ValueError(f"--rounds: {unknown} not among the rounds {known}")
+    for tag, seed, names in (r for r in ROUNDS if rounds is None or r[0] in rounds):
         for family in chosen:
             fold = out / family
             link_folder(fold / "train_data", [c for f, cs in fams.items() if f != family for c in cs])
@@ -271,6 +278,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, required=True, help="NanoBench directory")
     p.add_argument("--out", type=Path, required=True, help="output folder (resumable)")
     p.add_argument("--families", default=None, help="only these held-out families (comma-separated)")
+    p.add_argument("--rounds", default=None, help="only these rounds, by tag (comma-separated; see ROUNDS)")
     p.add_argument("--summary", action="store_true", help="write summary.json and table.md from what exists")
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -287,7 +295,8 @@ def main(argv=None) -> int:
         print(markdown(result))
         return 0
     families = [f.strip() for f in args.families.split(",")] if args.families else None
-    run(args.data, args.out, families, log)
+    rounds = [r.strip() for r in args.rounds.split(",")] if args.rounds else None
+    run(args.data, args.out, families, log, rounds)
     print("done")
     return 0
 

@@ -41,7 +41,7 @@ from almpc.data.flightlog import FlightLog
 from almpc.io import atomic_path
 from almpc.models import heading
 from almpc.models.heading import FRAMES
-from almpc.models.mlp import NY, QUATERNION_OUTPUTS, network_input
+from almpc.models.mlp import NY, NZ, QUATERNION_OUTPUTS, network_input
 from almpc.models.residual_physics import ResidualPhysicsMLP, residual_targets
 from almpc.models.torch_mlp import TorchContinuousMLP, TorchDiscreteMLP
 from almpc.systems.state import Q
@@ -49,7 +49,8 @@ from almpc.systems.vehicles import get_vehicle
 
 from . import datasets
 
-KINDS = ("discrete", "continuous", "residual_physics", "lstm")
+KINDS = ("discrete", "continuous", "residual_physics", "lstm", "history_mlp")
+HISTORY_KINDS = ("lstm", "history_mlp")  # read logged steps before each prediction; trained on windows
 LOSSES = ("mse", "huber", "cauchy")
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 _EVAL_CHUNK = 65536
@@ -81,10 +82,12 @@ class TrainConfig:
         frame: discrete model's input frame, "world" (the paper's) or "heading" (each transition
             expressed in the heading frame of its first state: a yaw-equivariant model, see
             :mod:`almpc.models.heading`).
-        history: kind "lstm" only: logged steps the cell reads before each prediction (its
-            ``rollout_steps`` is the horizon of the rollout loss, the only loss of that kind).
-        window_stride: kinds "lstm" and "discrete" with a rollout loss (``rollout_steps >= 2``): keep
-            every n-th training window (a budget knob; 1 = all).
+        history: kinds "lstm" (logged steps the cell reads before each prediction; its
+            ``rollout_steps`` is the horizon of the rollout loss, the only loss of that kind) and
+            "history_mlp" (past steps of body rate and input it reads; one-step loss unless
+            ``rollout_steps >= 2``).
+        window_stride: kinds "lstm", "history_mlp" and "discrete" with a rollout loss
+            (``rollout_steps >= 2``): keep every n-th training window (a budget knob; 1 = all).
         quaternion_output: kind "discrete" only: "normalised" (default) or "raw" (the paper's non-unit
             output, :class:`~almpc.models.mlp.DiscreteTimeMLP`); the one-step loss is the same for
             both (it compares the network's outputs), the rollout loss rolls the chosen form.
@@ -92,6 +95,8 @@ class TrainConfig:
     Kinds "residual_physics" (:mod:`almpc.models.residual_physics`: the MLP learns the one-step
     residual of the nominal physics model; one-step loss only) and "lstm"
     (:mod:`almpc.models.lstm`) are baselines of the field; their ``hidden_sizes`` is one width for "lstm".
+    Kind "history_mlp" (:mod:`almpc.models.history_mlp`, world frame, MSE) is the discrete model
+    with a short history of body rates and inputs (prediction-only).
     """
 
     kind: str = "discrete"
@@ -130,7 +135,7 @@ class TrainConfig:
             ("batch_size", self.batch_size >= 1, ">= 1", self.batch_size),
             ("learning_rate", self.learning_rate > 0, "> 0", self.learning_rate),
             ("rollout_steps", self.rollout_steps >= 0, ">= 0", self.rollout_steps),
-            ("rollout_steps", self.kind in ("discrete", "lstm") or self.rollout_steps <= 1,
+            ("rollout_steps", self.kind in ("discrete", *HISTORY_KINDS) or self.rollout_steps <= 1,
              "0 or 1 for the continuous baseline (trained on accelerations) and the residual physics "
              "model (one-step loss)", self.rollout_steps),
             ("rollout_steps", self.kind != "lstm" or self.rollout_steps >= 1,
@@ -139,9 +144,9 @@ class TrainConfig:
              "one width (the LSTM's hidden size) for the lstm", self.hidden_sizes),
             ("history", self.history >= 1, ">= 1 logged steps", self.history),
             ("window_stride", self.window_stride >= 1, ">= 1", self.window_stride),
-            ("window_stride", self.window_stride == 1 or self.kind == "lstm"
+            ("window_stride", self.window_stride == 1 or self.kind in HISTORY_KINDS
              or (self.kind == "discrete" and self.rollout_steps >= 2),
-             "1 unless the kind is lstm or discrete with a rollout loss (rollout_steps >= 2)",
+             "1 unless the kind is lstm, history_mlp or discrete with a rollout loss (rollout_steps >= 2)",
              self.window_stride),
             ("quaternion_output", self.quaternion_output in QUATERNION_OUTPUTS,
              f"one of {QUATERNION_OUTPUTS}", self.quaternion_output),
@@ -160,7 +165,9 @@ class TrainConfig:
              "a finite scale > 0 (normalised output units)", self.loss_scale),
             ("frame", self.frame in FRAMES, f"one of {FRAMES}", self.frame),
             ("frame", self.kind == "discrete" or self.frame == "world",
-             "'world' for the continuous baseline", self.frame),
+             "'world' for the kinds other than discrete", self.frame),
+            ("loss", self.kind not in HISTORY_KINDS or self.loss == "mse",
+             "'mse' for the history models (lstm, history_mlp)", self.loss),
         ]
         n_out = 6 if self.kind == "continuous" else NY
         if self.output_weights is not None:
@@ -372,7 +379,7 @@ def _config_signature(config: TrainConfig) -> dict:
         d.pop("loss_scale")
     if d["frame"] == "world":  # the same for the frame option
         d.pop("frame")
-    if d["kind"] != "lstm":  # fields of the lstm only: the other kinds' checkpoints still resume
+    if d["kind"] not in HISTORY_KINDS:  # fields of those only: the other kinds' checkpoints still resume
         d.pop("history")
         if d["window_stride"] == 1:  # (a discrete rollout loss may stride its windows)
             d.pop("window_stride")
@@ -413,11 +420,11 @@ def train(train_flights: list[FlightLog], val_flights: list[FlightLog], config: 
     """
     if not train_flights:
         raise ValueError("train_flights: expected at least one flight")
-    if config.kind == "lstm":
+    if config.kind in HISTORY_KINDS:
         if resume:
-            raise ValueError("resume: kind 'lstm' writes no checkpoints; expected a fresh run")
-        return train_lstm(train_flights, val_flights, config, dt=dt, vehicle=vehicle, input_kind=input_kind,
-                          progress=progress, log=log)
+            raise ValueError(f"resume: kind {config.kind!r} writes no checkpoints; expected a fresh run")
+        return train_history_model(train_flights, val_flights, config, dt=dt, vehicle=vehicle,
+                                   input_kind=input_kind, progress=progress, log=log)
     generator = set_determinism(config.seed)
     dtype = _DTYPES[config.dtype]
     physics_vehicle = get_vehicle(vehicle) if config.kind == "residual_physics" else None
@@ -590,11 +597,12 @@ def one_step_errors(model, flights: list[FlightLog], dt: float) -> dict:
     }
 
 
-# --- the LSTM baseline: rollout loss over the horizon -------------------------------------------
+# --- history models (the LSTM baseline, the history MLP): loss over windows after a history ------
 def lstm_windows(flights: list[FlightLog], dt: float, config: TrainConfig):
-    """``X (M, L+K+1, 13)``, ``U (M, L+K, 4)``: ``L = history`` logged steps, then the ``K = rollout_steps``
-    predicted ones (every ``window_stride``-th window of :func:`datasets.transition_windows`)."""
-    X, U = datasets.transition_windows(flights, dt, config.history + config.rollout_steps)
+    """``X (M, L+K+1, 13)``, ``U (M, L+K, 4)``: ``L = history`` logged steps, then the ``K`` predicted ones
+    (``K = rollout_steps``, at least 1; every ``window_stride``-th window of
+    :func:`datasets.transition_windows`)."""
+    X, U = datasets.transition_windows(flights, dt, config.history + config.window_steps)
     return X[::config.window_stride], U[::config.window_stride]
 
 
@@ -619,17 +627,20 @@ def _lstm_evaluate(net, X, U, L, state_scale) -> float:
         return total / X.shape[0]
 
 
-def train_lstm(train_flights: list[FlightLog], val_flights: list[FlightLog], config: TrainConfig, *,
-               dt: float, vehicle: str, input_kind: str = "thrust", progress: bool = False,
-               log=None) -> TrainResult:
-    """Train the LSTM baseline (:mod:`almpc.models.lstm`) on the ``rollout_steps``-step rollout loss.
+def train_history_model(train_flights: list[FlightLog], val_flights: list[FlightLog], config: TrainConfig, *,
+                        dt: float, vehicle: str, input_kind: str = "thrust", progress: bool = False,
+                        log=None) -> TrainResult:
+    """Train a history model on the ``K``-step rollout loss after ``L = history`` logged steps: the LSTM
+    baseline (:mod:`almpc.models.lstm`, ``K = rollout_steps``) or the history MLP
+    (:mod:`almpc.models.history_mlp`, ``K = 1``: the one-step loss, unless ``rollout_steps >= 2``).
 
     Same optimiser, seeding, early stopping (best validation weights kept) and non-finite guard as
     :func:`train`; no checkpoints. Normalisation: the network inputs and one-step residual targets at
-    the first predicted step of every window. ``metrics["val_one_step"]``: one step after the history.
+    the first predicted step of every window (the history MLP's past rates and inputs take the stats of
+    the current ones). The loss divides each ``[v, q, w]`` error by the state's std (LSTM) or by the
+    residual's std (history MLP: at ``K = 1`` the discrete model's one-step MSE in normalised output
+    units). ``metrics["val_one_step"]``: one step after the history.
     """
-    from almpc.models.torch_lstm import TorchLSTMDynamics
-
     generator = set_determinism(config.seed)
     dtype = _DTYPES[config.dtype]
     L = config.history
@@ -638,11 +649,8 @@ def train_lstm(train_flights: list[FlightLog], val_flights: list[FlightLog], con
                                   datasets.discrete_targets(X[:, L], X[:, L + 1], True))
     val = lstm_windows(val_flights, dt, config) if val_flights else None
     data_sha = data_digest((X, U), val)
-    net = TorchLSTMDynamics(config.hidden_sizes[0], dt=dt, history=L, input_kind=input_kind, vehicle=vehicle,
-                            dtype=dtype)
-    net.set_normalization(norm.input_mean, norm.input_std, norm.output_mean, norm.output_std)
+    net, state_scale = _history_net(config, norm, dt=dt, vehicle=vehicle, input_kind=input_kind, dtype=dtype)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-    state_scale = torch.as_tensor(norm.input_std[:10], dtype=dtype)
     Xt, Ut = torch.as_tensor(X, dtype=dtype), torch.as_tensor(U, dtype=dtype)
     Xv, Uv = (torch.as_tensor(a, dtype=dtype) for a in val) if val is not None else (None, None)
     best = {"val": math.inf, "epoch": 0, "state": copy.deepcopy(net.state_dict())}
@@ -692,6 +700,27 @@ def train_lstm(train_flights: list[FlightLog], val_flights: list[FlightLog], con
         metrics["val_one_step"] = lstm_one_step_errors(model, *val)
     metrics["unused_train_data"] = datasets.unused_rows(train_flights, dt, L + config.rollout_steps)
     return TrainResult(model, history, metrics, config, data_sha)
+
+
+def _history_net(config: TrainConfig, norm, *, dt: float, vehicle: str, input_kind: str, dtype):
+    """The torch net of a history kind with its normalisation set, and the loss's per-state scale (10,)."""
+    from almpc.models.history_mlp import PER_STEP
+    from almpc.models.torch_lstm import TorchLSTMDynamics
+    from almpc.models.torch_mlp import TorchHistoryMLP
+
+    L = config.history
+    if config.kind == "lstm":
+        net = TorchLSTMDynamics(config.hidden_sizes[0], dt=dt, history=L, input_kind=input_kind,
+                                vehicle=vehicle, dtype=dtype)
+        net.set_normalization(norm.input_mean, norm.input_std, norm.output_mean, norm.output_std)
+        return net, torch.as_tensor(norm.input_std[:10], dtype=dtype)
+    net = TorchHistoryMLP(config.hidden_sizes, dt=dt, history=L, input_kind=input_kind, vehicle=vehicle,
+                          dtype=dtype)
+    past = slice(NZ - PER_STEP, NZ)  # [w, u] of the current step: the stats of every past one
+    net.set_normalization(np.concatenate([norm.input_mean, np.tile(norm.input_mean[past], L)]),
+                          np.concatenate([norm.input_std, np.tile(norm.input_std[past], L)]),
+                          norm.output_mean, norm.output_std)
+    return net, torch.as_tensor(norm.output_std, dtype=dtype)
 
 
 def lstm_one_step_errors(model, X, U) -> dict:

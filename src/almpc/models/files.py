@@ -10,7 +10,9 @@ Layout of a file (schema version :data:`SCHEMA_VERSION`):
                 of a weight makes the file refuse to load
 
 Header fields: ``format`` ("almpc-model"), ``schema_version``, ``kind`` ("discrete" |
-``continuous`` | ``residual_physics`` | ``lstm``: the last two are baselines of the field,
+``continuous`` | ``residual_physics`` | ``lstm`` | ``history_mlp``: the two before the last are baselines
+of the field, the last the discrete model with a history of rates and inputs
+(:mod:`~almpc.models.history_mlp`: the arrays of "discrete", ``architecture.history``, ``n_in`` 14 + 7k),
 :mod:`~almpc.models.residual_physics` (same arrays as "discrete"; ``architecture.physics``
 "nominal_rk4") and :mod:`~almpc.models.lstm` (arrays ``lstm_W_ih``, ``lstm_W_hh``, ``lstm_b_ih``,
 ``lstm_b_hh``, the head ``W0``, ``b0`` and the normalisation; ``architecture.history``, activation
@@ -46,6 +48,7 @@ import numpy as np
 from almpc.io import atomic_path
 
 from .continuous import NA, ContinuousTimeMLP
+from .history_mlp import HistoryMLP, history_width
 from .input_map import check_input_map
 from .lstm import LSTMDynamics
 from .mlp import INPUT_KINDS, NY, NZ, DiscreteTimeMLP
@@ -54,7 +57,7 @@ from .residual_physics import PHYSICS, ResidualPhysicsMLP
 SCHEMA_VERSION = 2
 FORMAT = "almpc-model"
 # "residual_physics" (models/residual_physics.py) and "lstm" (models/lstm.py): baselines of the field.
-KINDS = ("discrete", "continuous", "residual_physics", "lstm")
+KINDS = ("discrete", "continuous", "residual_physics", "lstm", "history_mlp")
 _NORMALIZATION = ("input_mean", "input_std", "output_mean", "output_std")
 _LSTM_ARRAYS = {"lstm_W_ih": "W_ih", "lstm_W_hh": "W_hh", "lstm_b_ih": "b_ih", "lstm_b_hh": "b_hh",
                 "W0": "W_out", "b0": "b_out"}  # file member -> LSTMDynamics field
@@ -73,8 +76,10 @@ def model_kind(model) -> str:
         return "residual_physics"
     if isinstance(model, LSTMDynamics):
         return "lstm"
-    raise ValueError(f"model: expected a DiscreteTimeMLP, ContinuousTimeMLP, ResidualPhysicsMLP or "
-                     f"LSTMDynamics, got {type(model).__name__}")
+    if isinstance(model, HistoryMLP):
+        return "history_mlp"
+    raise ValueError(f"model: expected a DiscreteTimeMLP, ContinuousTimeMLP, ResidualPhysicsMLP, "
+                     f"LSTMDynamics or HistoryMLP, got {type(model).__name__}")
 
 
 def model_arrays(model) -> dict[str, np.ndarray]:
@@ -117,11 +122,12 @@ def file_digest(header_bytes: bytes, arrays: dict[str, np.ndarray]) -> str:
 
 def _architecture(model, kind: str) -> dict:
     arch = {"hidden_sizes": list(model.hidden_sizes), "activation": "lstm" if kind == "lstm" else "elu",
-            "residual": bool(getattr(model, "residual", kind in ("residual_physics", "lstm"))),
-            "n_in": NZ, "n_out": NA if kind == "continuous" else NY}
+            "residual": bool(getattr(model, "residual", kind in ("residual_physics", "lstm", "history_mlp"))),
+            "n_in": history_width(model.history) if kind == "history_mlp" else NZ,
+            "n_out": NA if kind == "continuous" else NY}
     if kind == "residual_physics":
         arch["physics"] = PHYSICS
-    if kind == "lstm":
+    if kind in ("lstm", "history_mlp"):
         arch["history"] = int(model.history)
     return arch
 
@@ -241,6 +247,9 @@ def _check_header(source: str, header: dict) -> None:
     if kind == "lstm" and (len(hidden) != 1 or type(arch.get("history")) is not int or arch["history"] < 1):
         raise ValueError(f"{source}: architecture hidden_sizes {hidden!r}, history {arch.get('history')!r}; "
                          f"expected one hidden size and an integer history >= 1 for an lstm model")
+    if kind == "history_mlp" and (type(arch.get("history")) is not int or arch["history"] < 1):
+        raise ValueError(f"{source}: architecture.history {arch.get('history')!r}, expected an integer >= 1 "
+                         f"for a history_mlp model")
     if kind == "residual_physics" and arch.get("physics") != PHYSICS:
         raise ValueError(f"{source}: architecture.physics {arch.get('physics')!r}, expected {PHYSICS!r}")
     dt = header.get("dt")
@@ -300,6 +309,8 @@ def model_from_contents(header: dict, arrays: dict[str, np.ndarray], source: str
                                     quaternion_output=header.get("quaternion_output", "normalised"))
         elif kind == "residual_physics":
             model = ResidualPhysicsMLP(**common)
+        elif kind == "history_mlp":
+            model = HistoryMLP(**common, history=header["architecture"]["history"])
         else:
             model = ContinuousTimeMLP(**common)
     except ValueError as err:  # shapes, std > 0, position_update, frame: say which file

@@ -141,12 +141,18 @@ class LSTMDynamics:
         the first are the first row repeated: a window at the very start sees a still history).
         Inputs from the start on are ``u[starts + k * step_every]``; ``x``/``u`` must cover them.
         """
-        x, u = np.asarray(x, float), np.asarray(u, float)
-        if x.ndim != 2 or x.shape[1] != NX or u.shape != (x.shape[0], NU):
-            raise ValueError(f"rollout_windows: expected x (T, {NX}) and u (T, {NU}), "
-                             f"got {x.shape}, {u.shape}")
-        starts = np.asarray(starts, int)
-        back = starts[:, None] + step_every * np.arange(-self.history, 0)[None, :]
-        back = np.maximum(back, 0)
-        ahead = starts[:, None] + step_every * np.arange(n_steps)[None, :]
-        return self.predict(x[back], u[back], x[starts], u[ahead])
+        return self.predict(*logged_windows(x, u, starts, n_steps, step_every, self.history))
+
+
+def logged_windows(x, u, starts, n_steps: int, step_every: int, history: int):
+    """What a history model predicts from, for windows starting at rows ``starts (n,)`` of a flight's
+    ``x (T, 13)``, ``u (T, 4)``: ``X_hist (n, L, 13)``, ``U_hist (n, L, 4)`` (the ``L = history`` rows
+    before each start, every ``step_every`` rows; rows before the first are the first row repeated),
+    ``x0 (n, 13)`` and the inputs ``U (n, n_steps, 4)`` = ``u[starts + k * step_every]``."""
+    x, u = np.asarray(x, float), np.asarray(u, float)
+    if x.ndim != 2 or x.shape[1] != NX or u.shape != (x.shape[0], NU):
+        raise ValueError(f"rollout_windows: expected x (T, {NX}) and u (T, {NU}), got {x.shape}, {u.shape}")
+    starts = np.asarray(starts, int)
+    back = np.maximum(starts[:, None] + step_every * np.arange(-history, 0)[None, :], 0)
+    ahead = starts[:, None] + step_every * np.arange(n_steps)[None, :]
+    return x[back], u[back], x[starts], u[ahead]

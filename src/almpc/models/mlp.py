@@ -93,25 +93,41 @@ def next_position(p, v, v_next, dt: float, position_update: str):
     return p + dt * v
 
 
-def validate_network_fields(model, n_out: int) -> None:
+def next_state_from_output(x, o, residual: bool, quaternion_output: str, dt: float,
+                           position_update: str) -> np.ndarray:
+    """The next state ``(..., 13)`` of ``x (..., 13)`` from the de-normalised network output
+    ``o (..., 10)`` (module doc: residual or direct, the quaternion form, the position update)."""
+    x = np.asarray(x, float)
+    if residual:
+        q = x[..., Q]
+        q = np.where(q[..., :1] < 0, -q, q)
+        o = o + np.concatenate([x[..., V], q, x[..., W]], axis=-1)
+    q_next = next_quaternion(o[..., 3:7], quaternion_output,
+                             lambda q: np.linalg.norm(q, axis=-1, keepdims=True))
+    p_next = next_position(x[..., P], x[..., V], o[..., 0:3], dt, position_update)
+    return np.concatenate([p_next, o[..., 0:3], q_next, o[..., 7:10]], axis=-1)
+
+
+def validate_network_fields(model, n_out: int, n_in: int = NZ) -> None:
     """Check and freeze the fields shared by the discrete and continuous networks (in place).
 
-    ``weights``/``biases`` become tuples of float arrays with consistent layer shapes from 14
-    inputs to ``n_out`` outputs; normalisation vectors get their shapes checked (std > 0).
+    ``weights``/``biases`` become tuples of float arrays with consistent layer shapes from ``n_in``
+    (14, or more for a history model) inputs to ``n_out`` outputs; normalisation vectors get their
+    shapes checked (std > 0).
     """
     ws = tuple(np.array(w, dtype=float) for w in model.weights)
     bs = tuple(np.array(b, dtype=float) for b in model.biases)
     if len(ws) != len(bs) or len(ws) < 2:
         raise ValueError(f"weights/biases: expected equally many (>= 2) layers, got {len(ws)}/{len(bs)}")
-    if ws[0].shape[1] != NZ or ws[-1].shape[0] != n_out:
-        raise ValueError(f"weights: expected input width {NZ} and output width {n_out}, "
+    if ws[0].shape[1] != n_in or ws[-1].shape[0] != n_out:
+        raise ValueError(f"weights: expected input width {n_in} and output width {n_out}, "
                          f"got {ws[0].shape[1]} and {ws[-1].shape[0]}")
     for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
         if b.shape != (w.shape[0],) or (i and w.shape[1] != ws[i - 1].shape[0]):
             raise ValueError(f"layer {i}: inconsistent shapes W {w.shape}, b {b.shape}")
     object.__setattr__(model, "weights", ws)
     object.__setattr__(model, "biases", bs)
-    for name, n in (("input_mean", NZ), ("input_std", NZ), ("output_mean", n_out), ("output_std", n_out)):
+    for name, n in (("input_mean", n_in), ("input_std", n_in), ("output_mean", n_out), ("output_std", n_out)):
         a = np.array(getattr(model, name), dtype=float)
         if a.shape != (n,):
             raise ValueError(f"{name}: expected shape ({n},), got {a.shape}")
@@ -236,15 +252,8 @@ class DiscreteTimeMLP(NetworkFields):
         W_last = self.weights[-1] if W_last is None else W_last
         b_last = self.biases[-1] if b_last is None else b_last
         o = (phi @ np.asarray(W_last).T + b_last) * self.output_std + self.output_mean
-        x = np.asarray(x, float)
-        if self.residual:
-            q = x[..., Q]
-            q = np.where(q[..., :1] < 0, -q, q)
-            o = o + np.concatenate([x[..., V], q, x[..., W]], axis=-1)
-        q_next = next_quaternion(o[..., 3:7], self.quaternion_output,
-                                 lambda q: np.linalg.norm(q, axis=-1, keepdims=True))
-        p_next = next_position(x[..., P], x[..., V], o[..., 0:3], self.dt, self.position_update)
-        return np.concatenate([p_next, o[..., 0:3], q_next, o[..., 7:10]], axis=-1)
+        return next_state_from_output(x, o, self.residual, self.quaternion_output, self.dt,
+                                      self.position_update)
 
     def step(self, x, u, W_last=None, b_last=None) -> np.ndarray:
         """``x_{t+1} = h(x_t, u_t)``: ``(..., 13), (..., 4) -> (..., 13)``."""

@@ -19,6 +19,7 @@ from almpc.systems.state import P, Q, V, W
 
 from .continuous import NA, ContinuousTimeMLP
 from .heading import check_frame
+from .history_mlp import HistoryMLP, history_width
 from .mlp import NY, NZ, POSITION_UPDATES, QUATERNION_OUTPUTS, DiscreteTimeMLP, next_position, next_quaternion
 
 
@@ -55,16 +56,16 @@ def rotate_states(x: torch.Tensor, cs: torch.Tensor) -> torch.Tensor:
 class _NormalizedMLP(nn.Module):
     """Dense ELU network with input/output normalisation buffers (the shared core)."""
 
-    def __init__(self, hidden_sizes, n_out: int, dtype=torch.float32):
+    def __init__(self, hidden_sizes, n_out: int, dtype=torch.float32, n_in: int = NZ):
         super().__init__()
         hidden_sizes = tuple(int(h) for h in hidden_sizes)
         if not hidden_sizes or min(hidden_sizes) < 1:
             raise ValueError(f"hidden_sizes: expected one or more positive widths, got {hidden_sizes}")
-        widths = (NZ, *hidden_sizes, n_out)
+        widths = (n_in, *hidden_sizes, n_out)
         self.layers = nn.ModuleList(nn.Linear(a, b, dtype=dtype)
                                     for a, b in zip(widths[:-1], widths[1:], strict=True))
-        self.register_buffer("input_mean", torch.zeros(NZ, dtype=dtype))
-        self.register_buffer("input_std", torch.ones(NZ, dtype=dtype))
+        self.register_buffer("input_mean", torch.zeros(n_in, dtype=dtype))
+        self.register_buffer("input_std", torch.ones(n_in, dtype=dtype))
         self.register_buffer("output_mean", torch.zeros(n_out, dtype=dtype))
         self.register_buffer("output_std", torch.ones(n_out, dtype=dtype))
 
@@ -230,3 +231,52 @@ def torch_model_from_numpy(model, dtype=torch.float64):
     if isinstance(model, ContinuousTimeMLP):
         return TorchContinuousMLP.from_numpy_model(model, dtype)
     raise ValueError(f"model: expected a DiscreteTimeMLP or ContinuousTimeMLP, got {type(model).__name__}")
+
+
+class TorchHistoryMLP(_NormalizedMLP):
+    """Torch twin of :class:`~almpc.models.history_mlp.HistoryMLP` (training; same formula)."""
+
+    def __init__(self, hidden_sizes=(64, 32, 32), *, dt: float, history: int = 5, input_kind: str = "thrust",
+                 vehicle: str = "", dtype=torch.float32):
+        if int(history) != history or history < 1:
+            raise ValueError(f"history: expected an integer >= 1 past steps, got {history}")
+        if not dt > 0:
+            raise ValueError(f"dt: expected > 0 s, got {dt}")
+        super().__init__(hidden_sizes, NY, dtype, n_in=history_width(history))
+        self.dt, self.history = float(dt), int(history)
+        self.input_kind, self.vehicle = input_kind, vehicle
+
+    def step(self, x, u, W_reg, U_reg):
+        """The next state ``(n, 13)`` of ``x``, ``u`` and the register ``W_reg (n, k, 3)``,
+        ``U_reg (n, k, 4)`` (most recent first)."""
+        hist = torch.cat([W_reg, U_reg], dim=-1).reshape(x.shape[0], -1)
+        z = torch.cat([network_input(x, u), hist], dim=-1)
+        o = self.normalized_output(self.normalize_input(z)) * self.output_std + self.output_mean
+        o = o + torch.cat([x[..., V], canonical_quaternion(x[..., Q]), x[..., W]], dim=-1)
+        q_next = o[..., 3:7] / torch.linalg.vector_norm(o[..., 3:7], dim=-1, keepdim=True)
+        return torch.cat([x[..., P] + self.dt * x[..., V], o[..., 0:3], q_next, o[..., 7:10]], dim=-1)
+
+    def forward(self, X_hist, U_hist, x0, U):
+        """As :meth:`HistoryMLP.predict`: ``(n, L, 13), (n, L, 4), (n, 13), (n, T, 4) -> (n, T+1, 13)``."""
+        k = self.history
+        W_reg = torch.flip(X_hist, dims=(1,))[:, :k, W]
+        U_reg = torch.flip(U_hist, dims=(1,))[:, :k]
+        x, out = x0, [x0]
+        for j in range(U.shape[1]):
+            x_next = self.step(x, U[:, j], W_reg, U_reg)
+            W_reg = torch.cat([x[:, None, W], W_reg[:, :-1]], dim=1)
+            U_reg = torch.cat([U[:, None, j], U_reg[:, :-1]], dim=1)
+            x = x_next
+            out.append(x)
+        return torch.stack(out, dim=1)
+
+    @classmethod
+    def from_numpy_model(cls, model, dtype=torch.float64) -> TorchHistoryMLP:
+        net = cls(model.hidden_sizes, dt=model.dt, history=model.history, input_kind=model.input_kind,
+                  vehicle=model.vehicle, dtype=dtype)
+        net._load_numpy(model)
+        return net
+
+    def to_numpy_model(self) -> HistoryMLP:
+        return HistoryMLP(**self._numpy_arrays(), dt=self.dt, history=self.history,
+                          input_kind=self.input_kind, vehicle=self.vehicle)
