@@ -153,10 +153,11 @@ def test_a_continuous_model_is_not_the_mpc_model():
 # --- schema 1 and the shipped files -------------------------------------------------------------
 # arrays_sha256 of the shipped files' arrays before they were re-stamped as schema 2 (git 62c02bd):
 # the same SHA-256 over the float64 bytes, so the weights are bitwise those that were trained.
-# crazyflie_discrete was retrained on rotor thrusts (the identified PWM map, docs/models.md) and
-# written as schema 2 directly: its digest is the one its training wrote, and it was never re-stamped.
+# crazyflie_discrete and crazyflie_continuous were retrained on rotor thrusts (the identified PWM map,
+# docs/models.md) and written as schema 2 directly: their digests are the ones their training wrote,
+# and they were never re-stamped.
 SHIPPED_ARRAYS_SHA256 = {
-    "crazyflie_continuous": "67139473761a4b69227f15ef1560d7d84fef0abe0c2c90806a6d91827d4b913e",
+    "crazyflie_continuous": "bcd53a3eed932e4155435aa49ed760faf4ec99c4380c00e456a6f02598ec4abf",
     "crazyflie_discrete": "436bb93636d75e6b7ac14b30707e8ec9c14ab4f9157dfdc224b23cb45a4d47ba",
     "paper250_continuous": "1712177d64a5de7c45ee1c43f947e0b90b9ba2301d0078e3398449c7103845d2",
     "paper250_discrete": "448b223cd41f4c91dad52fe977faaba69c53149f0f8a53b0f0b5a88d4eabf2f4",
@@ -168,7 +169,7 @@ def test_shipped_files_are_schema_2_with_their_weights_bitwise_unchanged(name):
     header, arrays = read_model_file(SHIPPED_DIR / f"{name}.npz")
     assert header["schema_version"] == files.SCHEMA_VERSION == 2
     assert files.arrays_digest(arrays) == SHIPPED_ARRAYS_SHA256[name] == header["arrays_sha256"]
-    if name == "crazyflie_discrete":
+    if name.startswith("crazyflie"):
         assert "restamped" not in header["provenance"] and header["input_map"]["kind"] == "pwm_to_thrust"
     else:
         assert header["provenance"]["restamped"]["from_schema_version"] == 1
