@@ -277,7 +277,7 @@ def test_task_cpu_time_is_counted_per_section_and_read_back_from_the_cache(tmp_p
     def run():
         engine = Engine(tmp_path, SerialExecutor(), progress=False)
         engine.section = "a"
-        engine.call("os:system", {"command": "sleep 0.3"}, label="sleep")
+        engine.call("os:system", {"command": "sleep 1"}, label="sleep")
         engine.map_threads(lambda s: engine.call("json:loads", {"s": s}), ["[1]", "[2]"])
         engine.section = "b"
         engine.call("json:loads", {"s": "[3]"})
@@ -287,7 +287,8 @@ def test_task_cpu_time_is_counted_per_section_and_read_back_from_the_cache(tmp_p
     tasks = [json.loads(p.read_text()) for p in (tmp_path / "cache").rglob("*.task.json")]
     recorded = {t["config"]["kwargs"].get("s", t["label"]): t["cpu_s"] for t in tasks}
     assert set(recorded) == {"sleep", "[1]", "[2]", "[3]"}
-    assert recorded["sleep"] < 0.2  # 0.3 s of wall time, next to no CPU
+    # 1 s of wall time, next to no CPU (a shell's start-up: 0.2 s was seen on a loaded machine)
+    assert recorded["sleep"] < 0.5
     assert first.cpu_s["a"] == pytest.approx(recorded["sleep"] + recorded["[1]"] + recorded["[2]"], abs=1e-2)
     assert first.cpu_s["b"] == pytest.approx(recorded["[3]"], abs=1e-2)
     again = run()
