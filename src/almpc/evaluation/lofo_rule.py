@@ -70,7 +70,8 @@ ROUNDS = (("s0", 0, ("heading", "rollout")), ("s1", 1, ("heading", "rollout")),
           ("h2", 2, ("heading",)), ("h3", 3, ("heading",)),
           ("q0", 0, ("quat_raw",)), ("q1", 1, ("quat_raw",)),
           ("e0", 0, ("ensemble",)), ("e1", 1, ("ensemble",)),
-          ("H0", 0, ("history",)), ("H1", 1, ("history",)))
+          ("H0", 0, ("history",)), ("H1", 1, ("history",)),
+          ("L1", 1, ("lstm_long",)))  # a second seed of the best baseline in w
 IDENTIFY = ("--refine-horizon", "0", "--delays", "0.04", "--time-constants", "0,0.03",
             "--max-samples", "20000")
 START_EVERY = 10  # every 10th window start (all rows: the benchmark's metric; see docs)
