@@ -3,6 +3,8 @@
 * :class:`DiscreteTimeMLP` / :class:`ContinuousTimeMLP`: numpy references (``mlp``, ``continuous``);
 * ``torch_mlp``: PyTorch twins for training; ``symbolic``: CasADi views for the MPC;
 * ``files``: ``save_model`` / ``load_model``; ``onnx_export``: ``export_onnx``;
+* ``ensemble``: ``merge_discrete`` (K discrete models as one network predicting their mean);
+* ``residual_physics``, ``lstm``, ``history_mlp``: prediction baselines and candidates (not flown);
 * :func:`shipped_model`: the default models in ``almpc/assets/models/``.
 """
 
