@@ -133,3 +133,14 @@ def test_the_rule_summary_through_almpc_study(tmp_path, capsys):
     table = (tmp_path / "table.md").read_text()
     assert table.splitlines()[2].startswith("| heading | 2 | 2 |") and "| model | flies |" in table
     assert (tmp_path / "summary.json").is_file() and "| heading |" in capsys.readouterr().out
+
+
+def test_the_rule_refuses_an_unknown_round_before_any_work(tmp_path, capsys):
+    from almpc.cli import main
+
+    data = _fake_nanobench(tmp_path)
+    out = tmp_path / "out"
+    assert main(["study", "model_rule", "--data", str(data), "--out", str(out), "--rounds", "s0,nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--rounds: ['nope'] not among the rounds" in err[0]
+    assert not any(p.is_dir() for p in out.iterdir())  # no fold was started
