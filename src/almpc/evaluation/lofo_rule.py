@@ -114,37 +114,43 @@ def _predictor(name: str, path: Path):
     return adapter(model, name=name)
 
 
-def _evaluate(tag: str, seed: int, names, fold: Path, flights: list, identified: Path, log) -> None:
+def _nanobench_result(predictors: dict, flights: list, seed: int) -> dict:
+    """The NanoBench metric of the round's models (windows from every :data:`START_EVERY`-th row)."""
     from almpc.evaluation.error_norms import evaluate_error_norms
 
-    out = fold / f"eval_{tag}.json"
-    if out.is_file():
-        return
-    predictors = {n: _predictor(n, fold / f"{n}_s{seed}.npz") for n in names} | _references(tag, identified)
-    t0 = time.perf_counter()
     ev = evaluate_error_norms(predictors, flights, 50, step_s=0.01, start_every=START_EVERY)
     pooled = ev.pooled()
-    result = {"seed": seed, "flights": len(flights), "start_every": START_EVERY, "skipped": ev.skipped,
-              "models": {m: {h: pooled[m][h] for h in HORIZONS} for m in pooled}}
-    out.write_text(dumps_strict(result, indent=1))
-    log(f"  evaluated {fold.name} {tag}: {len(predictors)} models, {time.perf_counter() - t0:.0f} s")
+    return {"seed": seed, "flights": len(flights), "start_every": START_EVERY, "skipped": ev.skipped,
+            "models": {m: {h: pooled[m][h] for h in HORIZONS} for m in pooled}}
 
 
-def _evaluate_rmse(tag: str, seed: int, names, fold: Path, flights: list, identified: Path, log) -> None:
+def _rmse_result(predictors: dict, flights: list, seed: int) -> dict:
     """The project's pooled RMSE (windows every 0.1 s) of the round's models at :data:`RMSE_HORIZONS`."""
     from almpc.evaluation.tables import evaluate
 
-    out = fold / f"rmse_{tag}.json"
-    if out.is_file():
-        return
-    predictors = {n: _predictor(n, fold / f"{n}_s{seed}.npz") for n in names} | _references(tag, identified)
-    t0 = time.perf_counter()
     ev = evaluate(predictors, flights, RMSE_HORIZONS, stride_s=0.1, step_s=0.01)
     keep = ("v_rmse", "w_rmse", "windows", "diverged", "windows_total")
     pooled = {m: {h: {k: s[k] for k in keep} for h, s in hs.items()} for m, hs in ev.pooled().items()}
-    result = {"seed": seed, "flights": len(flights), "stride_s": 0.1, "skipped": ev.skipped, "models": pooled}
-    out.write_text(dumps_strict(result, indent=1))
-    log(f"  pooled RMSE {fold.name} {tag}: {len(predictors)} models, {time.perf_counter() - t0:.0f} s")
+    return {"seed": seed, "flights": len(flights), "stride_s": 0.1, "skipped": ev.skipped, "models": pooled}
+
+
+# a round's evaluations: (file prefix, what the log calls it, the result's function)
+EVALUATIONS = (("eval", "evaluated", _nanobench_result), ("rmse", "pooled RMSE", _rmse_result))
+
+
+def _evaluate(tag: str, seed: int, names, fold: Path, held_out, identified: Path, log) -> None:
+    """The round's evaluations that are not written yet (``fold/<prefix>_<tag>.json``), the models loaded
+    once for all of them; ``held_out()`` gives the held-out family's flights (loaded only if needed)."""
+    missing = [e for e in EVALUATIONS if not (fold / f"{e[0]}_{tag}.json").is_file()]
+    if not missing:
+        return
+    predictors = {n: _predictor(n, fold / f"{n}_s{seed}.npz") for n in names} | _references(tag, identified)
+    flights = held_out()
+    for prefix, label, result_of in missing:
+        t0 = time.perf_counter()
+        result = result_of(predictors, flights, seed)
+        (fold / f"{prefix}_{tag}.json").write_text(dumps_strict(result, indent=1))
+        log(f"  {label} {fold.name} {tag}: {len(predictors)} models, {time.perf_counter() - t0:.0f} s")
 
 
 def _references(tag: str, identified: Path) -> dict:
@@ -194,9 +200,7 @@ def run(data: Path, out: Path, families: list[str] | None, log, rounds: list[str
                       str(identified), *IDENTIFY, log=log)
             for name in names:
                 _train(name, seed, fold, train_data, identified, log)
-            for evaluate, prefix in ((_evaluate, "eval"), (_evaluate_rmse, "rmse")):
-                if not (fold / f"{prefix}_{tag}.json").is_file():
-                    evaluate(tag, seed, names, fold, select_groups(loaded(), [family]), identified, log)
+            _evaluate(tag, seed, names, fold, lambda f=family: select_groups(loaded(), [f]), identified, log)
     return True
 
 
