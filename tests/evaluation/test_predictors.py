@@ -119,3 +119,19 @@ def test_physics_substeps_match_finer_nominal_rk4(rng):
         ref = rk4_step(ref, flight.u, DT / 4, PAPER_QUADROTOR)
     ref[:, 6:10] /= np.linalg.norm(ref[:, 6:10], axis=1, keepdims=True)
     np.testing.assert_allclose(got, ref, atol=1e-14)
+
+
+def test_every_model_file_kind_has_its_predictor():
+    from almpc.evaluation.prediction import (
+        PREDICTOR_OF_KIND,
+        ContinuousModelPredictor,
+        HistoryModelPredictor,
+        learned_predictor,
+    )
+    from almpc.models.files import KINDS
+
+    assert set(PREDICTOR_OF_KIND) == set(KINDS)
+    assert PREDICTOR_OF_KIND["continuous"] is ContinuousModelPredictor
+    assert PREDICTOR_OF_KIND["lstm"] is PREDICTOR_OF_KIND["history_mlp"] is HistoryModelPredictor
+    with pytest.raises(ValueError, match="kind: expected one of"):
+        learned_predictor(object(), "nope", "x")

@@ -47,7 +47,6 @@ from almpc.io import dumps_strict
 LEARNED_KINDS = ("discrete", "continuous")  # shipped: evaluated by default
 # evaluated when --models names them (almpc train --kind)
 BASELINE_KINDS = ("residual_physics", "lstm", "history_mlp")
-HISTORY_KINDS = ("lstm", "history_mlp")  # read the log before each window
 WINDOWS_SHOWN = 5  # diverged windows named on stderr per model (all of them are in the JSON)
 
 
@@ -230,11 +229,9 @@ def build_predictors(vehicle, args) -> tuple[dict, dict, dict]:
     """Predictors in Table IV order, the model files used, and the models that are missing (reason)."""
     from almpc.evaluation.prediction import (
         ConstantVelocityPredictor,
-        ContinuousModelPredictor,
-        DiscreteModelPredictor,
-        HistoryModelPredictor,
         IdentifiedPhysicsPredictor,
         PhysicsPredictor,
+        learned_predictor,
     )
     from almpc.models.files import load_model
 
@@ -248,13 +245,11 @@ def build_predictors(vehicle, args) -> tuple[dict, dict, dict]:
             model_files[kind] = None
             continue
         model_files[kind] = str(path)
-        adapter = DiscreteModelPredictor if kind == "discrete" else ContinuousModelPredictor
-        predictors[kind] = adapter(model, name=kind)
+        predictors[kind] = learned_predictor(model, kind, kind)
     for kind in (k for k in BASELINE_KINDS if k in files):
         model = load_model(files[kind], vehicle=vehicle.name, kind=kind)
         model_files[kind] = files[kind]
-        adapter = HistoryModelPredictor if kind in HISTORY_KINDS else DiscreteModelPredictor
-        predictors[kind] = adapter(model, name=kind)
+        predictors[kind] = learned_predictor(model, kind, kind)
     predictors["physics"] = PhysicsPredictor(vehicle, substeps=args.physics_substeps,
                                              battery_compensation=args.battery_compensation)
     try:

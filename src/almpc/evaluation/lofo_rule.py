@@ -99,19 +99,11 @@ def _train(name: str, seed: int, fold: Path, train_dir: Path, identified: Path, 
 
 
 def _predictor(name: str, path: Path):
-    from almpc.evaluation.prediction import (
-        ContinuousModelPredictor,
-        DiscreteModelPredictor,
-        HistoryModelPredictor,
-    )
+    from almpc.evaluation.prediction import learned_predictor
     from almpc.models.files import load_model
 
     kind = "discrete" if name in ENSEMBLES else CANDIDATES[name][0]
-    model = load_model(path, vehicle="crazyflie", kind=kind)
-    adapters = {"continuous": ContinuousModelPredictor, "lstm": HistoryModelPredictor,
-                "history_mlp": HistoryModelPredictor}
-    adapter = adapters.get(kind, DiscreteModelPredictor)
-    return adapter(model, name=name)
+    return learned_predictor(load_model(path, vehicle="crazyflie", kind=kind), kind, name)
 
 
 def _nanobench_result(predictors: dict, flights: list, seed: int) -> dict:

@@ -172,6 +172,19 @@ class HistoryModelPredictor(_LearnedModelPredictor):
                          f"(the rollout harness does)")
 
 
+# the predictor of a learned model, by its model file's kind (almpc.models.files.KINDS)
+PREDICTOR_OF_KIND = {"discrete": DiscreteModelPredictor, "residual_physics": DiscreteModelPredictor,
+                     "continuous": ContinuousModelPredictor, "lstm": HistoryModelPredictor,
+                     "history_mlp": HistoryModelPredictor}
+
+
+def learned_predictor(model, kind: str, name: str):
+    """The evaluation's predictor of a learned ``model`` of file kind ``kind`` (:data:`PREDICTOR_OF_KIND`)."""
+    if kind not in PREDICTOR_OF_KIND:
+        raise ValueError(f"kind: expected one of {tuple(PREDICTOR_OF_KIND)}, got {kind!r}")
+    return PREDICTOR_OF_KIND[kind](model, name=name)
+
+
 # --- model-free references ----------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True, eq=False)
 class PhysicsPredictor:
