@@ -22,10 +22,10 @@ import dataclasses
 
 import numpy as np
 
-from almpc.systems.state import NU, NX, P, Q, V, W
+from almpc.systems.state import NU, NX
 
 from .input_map import validate_model_input_map
-from .mlp import INPUT_KINDS, NY, NZ, network_input
+from .mlp import INPUT_KINDS, NY, NZ, network_input, next_state_from_output
 
 
 def sigmoid(a):
@@ -109,11 +109,7 @@ class LSTMDynamics:
     def next_state(self, x, h) -> np.ndarray:
         """The next state ``(n, 13)`` of ``x (n, 13)`` from the cell's hidden state ``h (n, H)``."""
         o = (h @ self.W_out.T + self.b_out) * self.output_std + self.output_mean
-        q = x[..., Q]
-        q = np.where(q[..., :1] < 0, -q, q)
-        o = o + np.concatenate([x[..., V], q, x[..., W]], axis=-1)
-        q_next = o[..., 3:7] / np.linalg.norm(o[..., 3:7], axis=-1, keepdims=True)
-        return np.concatenate([x[..., P] + self.dt * x[..., V], o[..., 0:3], q_next, o[..., 7:10]], axis=-1)
+        return next_state_from_output(x, o, True, "normalised", self.dt, "euler")
 
     def predict(self, X_hist, U_hist, x0, U) -> np.ndarray:
         """Open-loop prediction ``(n, T+1, 13)`` (``x0`` first) after reading the history.

@@ -6,11 +6,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from almpc.systems.state import P, Q, V, W
-
 from .lstm import LSTMDynamics
 from .mlp import NY, NZ
-from .torch_mlp import canonical_quaternion, network_input
+from .torch_mlp import network_input, next_state_from_output
 
 
 class TorchLSTMDynamics(nn.Module):
@@ -46,9 +44,7 @@ class TorchLSTMDynamics(nn.Module):
 
     def next_state(self, x, h):
         o = self.head(h) * self.output_std + self.output_mean
-        o = o + torch.cat([x[..., V], canonical_quaternion(x[..., Q]), x[..., W]], dim=-1)
-        q_next = o[..., 3:7] / torch.linalg.vector_norm(o[..., 3:7], dim=-1, keepdim=True)
-        return torch.cat([x[..., P] + self.dt * x[..., V], o[..., 0:3], q_next, o[..., 7:10]], dim=-1)
+        return next_state_from_output(x, o, True, "normalised", self.dt, "euler")
 
     def forward(self, X_hist, U_hist, x0, U):
         """As :meth:`LSTMDynamics.predict`: ``(n, L, 13), (n, L, 4), (n, 13), (n, T, 4) -> (n, T+1, 13)``."""

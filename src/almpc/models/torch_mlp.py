@@ -53,6 +53,18 @@ def rotate_states(x: torch.Tensor, cs: torch.Tensor) -> torch.Tensor:
     return torch.cat([planar(x[..., P]), planar(x[..., V]), q, x[..., W]], dim=-1)
 
 
+def next_state_from_output(x: torch.Tensor, o: torch.Tensor, residual: bool, quaternion_output: str,
+                           dt: float, position_update: str) -> torch.Tensor:
+    """Torch twin of :func:`almpc.models.mlp.next_state_from_output`: the next state ``(..., 13)`` of
+    ``x`` from the de-normalised network output ``o (..., 10)``."""
+    if residual:
+        o = o + torch.cat([x[..., V], canonical_quaternion(x[..., Q]), x[..., W]], dim=-1)
+    q_next = next_quaternion(o[..., 3:7], quaternion_output,
+                             lambda q: torch.linalg.vector_norm(q, dim=-1, keepdim=True))
+    p_next = next_position(x[..., P], x[..., V], o[..., 0:3], dt, position_update)
+    return torch.cat([p_next, o[..., 0:3], q_next, o[..., 7:10]], dim=-1)
+
+
 class _NormalizedMLP(nn.Module):
     """Dense ELU network with input/output normalisation buffers (the shared core)."""
 
@@ -136,12 +148,6 @@ class TorchDiscreteMLP(_NormalizedMLP):
         self.input_kind = input_kind
         self.vehicle = vehicle
 
-    def base_output(self, x: torch.Tensor) -> torch.Tensor:
-        """What the network output is added to: ``[v, q (w >= 0), w]`` (residual) or 0 (direct)."""
-        if not self.residual:
-            return torch.zeros(x.shape[:-1] + (NY,), dtype=x.dtype)
-        return torch.cat([x[..., V], canonical_quaternion(x[..., Q]), x[..., W]], dim=-1)
-
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         if self.frame == "heading":
             cs = heading_twist(x[..., Q])
@@ -151,11 +157,8 @@ class TorchDiscreteMLP(_NormalizedMLP):
 
     def network_frame_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The step of a state given in the network's frame (the world frame's step)."""
-        o = self.output(x, u) + self.base_output(x)
-        q_next = next_quaternion(o[..., 3:7], self.quaternion_output,
-                                 lambda q: torch.linalg.vector_norm(q, dim=-1, keepdim=True))
-        p_next = next_position(x[..., P], x[..., V], o[..., 0:3], self.dt, self.position_update)
-        return torch.cat([p_next, o[..., 0:3], q_next, o[..., 7:10]], dim=-1)
+        return next_state_from_output(x, self.output(x, u), self.residual, self.quaternion_output, self.dt,
+                                      self.position_update)
 
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return self.step(x, u)
@@ -252,9 +255,7 @@ class TorchHistoryMLP(_NormalizedMLP):
         hist = torch.cat([W_reg, U_reg], dim=-1).reshape(x.shape[0], -1)
         z = torch.cat([network_input(x, u), hist], dim=-1)
         o = self.normalized_output(self.normalize_input(z)) * self.output_std + self.output_mean
-        o = o + torch.cat([x[..., V], canonical_quaternion(x[..., Q]), x[..., W]], dim=-1)
-        q_next = o[..., 3:7] / torch.linalg.vector_norm(o[..., 3:7], dim=-1, keepdim=True)
-        return torch.cat([x[..., P] + self.dt * x[..., V], o[..., 0:3], q_next, o[..., 7:10]], dim=-1)
+        return next_state_from_output(x, o, True, "normalised", self.dt, "euler")
 
     def forward(self, X_hist, U_hist, x0, U):
         """As :meth:`HistoryMLP.predict`: ``(n, L, 13), (n, L, 4), (n, 13), (n, T, 4) -> (n, T+1, 13)``."""
