@@ -76,6 +76,14 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
 
 
+def _median_p99(prefix: str, values_ms: np.ndarray) -> dict[str, float]:
+    """``{prefix}_median`` and ``{prefix}_p99`` of the step times [ms]; NaN for a minute with none."""
+    if not values_ms.size:
+        return {f"{prefix}_median": math.nan, f"{prefix}_p99": math.nan}
+    return {f"{prefix}_median": float(np.median(values_ms)),
+            f"{prefix}_p99": float(np.percentile(values_ms, 99))}
+
+
 class SoakMeter:
     """Loop sink: per-minute statistics of a long flight in O(steps per minute) memory.
 
@@ -127,10 +135,7 @@ class SoakMeter:
         self._finite &= learner_finite(self._controller) is not False
         counters = self._counters()
         row = {"variant": f"minute_{m + 1}", "controller": "adaptive", "minute": m + 1,
-               "step_ms_median": float(np.median(ms)) if ms.size else math.nan,
-               "step_ms_p99": float(np.percentile(ms, 99)) if ms.size else math.nan,
-               "step_cpu_ms_median": float(np.median(cpu_ms)) if cpu_ms.size else math.nan,
-               "step_cpu_ms_p99": float(np.percentile(cpu_ms, 99)) if cpu_ms.size else math.nan,
+               **_median_p99("step_ms", ms), **_median_p99("step_cpu_ms", cpu_ms),
                "rss_mb": float(self._memory()),
                "position_rmse_m": float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
                "crashed": bool(crash_reason), "crash_reason": crash_reason,
