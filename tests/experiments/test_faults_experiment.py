@@ -96,6 +96,10 @@ def test_the_failure_list_leaves_out_counters_that_are_not_failures():
            "count_mpc_qp_failed_std": 0.0, "count_estimates_rejected": 0}
     assert faults._failures(row) == "mpc_qp_failed 2"
     assert faults._failures({"count_mpc_success": 5}) == "none"
+    # the same rule as the flight's failure counts: run lengths and injected faults are not failures
+    row = {"count_faults_injected": 3, "count_estimates_rejected": 3,
+           "count_estimates_rejected_longest_run": 3, "count_estimates_stale_longest_run": 2}
+    assert faults._failures(row) == "estimates_rejected 3"
 
 
 def test_the_recovery_goal_is_not_measured_without_static_and_compares_with_it():

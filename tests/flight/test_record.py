@@ -222,6 +222,9 @@ def test_the_kalman_extrapolation_count_is_a_flight_counter_not_a_failure(tmp_pa
     assert "learner_extrapolated_updates" not in failure_counts(r.counters)
     assert failure_counts({"learner_extrapolated_updates": 3, "mpc_success": 5, "learner_rolled_back": 1}) \
         == {"learner_rolled_back": 1}
+    assert failure_counts({"faults_injected": 2, "estimates_stale": 4, "estimates_stale_longest_run": 4,
+                           "estimates_rejected_longest_run": 1, "estimates_rejected": 1}) \
+        == {"estimates_stale": 4, "estimates_rejected": 1}
     sgd = fly(FlightSetup(controller="adaptive", reference="circle", duration=0.2, learner="sgd"))
     assert sgd.counters["learner_extrapolated_updates"] == 0
 

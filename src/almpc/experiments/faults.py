@@ -16,6 +16,7 @@ import numpy as np
 
 from almpc.control.controllers import PAPER_CONTROLLERS
 from almpc.flight.faults import FAULT_NAMES, Fault
+from almpc.flight.record import failure_counts
 from almpc.io import number_or_nan
 
 FAULT_REFERENCES = ("hover", "circle")
@@ -26,9 +27,6 @@ RECOVERY_WINDOW_S = 0.5  # the error's trailing RMS window (one noisy step is no
 PRE_FAULT_WINDOW_S = 3.0  # the pre-fault RMSE is over [t_fault - 3 s, t_fault)
 ONLINE = ("static_ol", "adaptive")  # learner faults need online learning
 SGD_ONLY = ("lr_shock",)  # multiplies the SGD learner's learning rate: the other learners have none
-# Counters that are not failures (shown in the JSON, not in the table's failure list); the Kalman
-# learner's extrapolated updates are most of its updates on any moving flight (an event, not a fault)
-_NOT_FAILURES = ("mpc_success", "faults_injected", "learner_extrapolated_updates")
 
 
 def recovery(t: np.ndarray, error: np.ndarray, fault_t: float, *, completed: bool = True,
@@ -139,9 +137,8 @@ def _ratio(row: dict, key: str) -> str:
 
 
 def _failures(row: dict) -> str:
-    items = [(k[6:], v) for k, v in row.items() if k.startswith("count_") and not k.endswith("_std")
-             and k[6:] not in _NOT_FAILURES and v]
-    return ", ".join(f"{k} {v}" for k, v in items) or "none"
+    counters = {k[6:]: v for k, v in row.items() if k.startswith("count_") and not k.endswith("_std")}
+    return ", ".join(f"{k} {v}" for k, v in failure_counts(counters).items()) or "none"
 
 
 def faults_table(rows: list[dict]) -> str:

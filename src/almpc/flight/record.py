@@ -58,14 +58,22 @@ EXTRA_WIDTHS = {
     "x_plan_next": NX,
 }
 STATUSES = ("completed", "crashed", "interrupted", "failed")
-# counters that count events, not failures (besides every ``*success`` key)
-NOT_FAILURES = ("estimates_rejected_longest_run", "learner_extrapolated_updates")
+# counters that count events, not failures (besides every ``*success`` key, and every
+# ``*_longest_run``: the length in steps of the longest run of a failure counted under its own key);
+# the Kalman learner's extrapolated updates are most of its updates on any moving flight, and an
+# injected fault is the user's event (what it causes has its own counters)
+NOT_FAILURES = ("learner_extrapolated_updates", "faults_injected")
+
+
+def is_failure_counter(key: str) -> bool:
+    """Whether the counter ``key`` counts failures (see :data:`NOT_FAILURES`)."""
+    return not key.endswith(("success", "_longest_run")) and key not in NOT_FAILURES
 
 
 def failure_counts(counters: dict) -> dict:
-    """The failure counters of ``counters`` that are not 0 (``*success`` and :data:`NOT_FAILURES` left
-    out): what the CLI warns about and the plot's title lists."""
-    return {k: v for k, v in counters.items() if v and not k.endswith("success") and k not in NOT_FAILURES}
+    """The failure counters of ``counters`` that are not 0 (:func:`is_failure_counter`): what the CLI
+    warns about, the plot's title and the faults table list."""
+    return {k: v for k, v in counters.items() if v and is_failure_counter(k)}
 _ARRAYS = {
     "t": 0,
     "x_true": NX,
