@@ -210,6 +210,11 @@ class ActiveLearningOptions:
             the network alone, "auto" (default) "rigid_body" for a model trained on real logs
             through an input map (``model.input_map``: the shipped Crazyflie model), else "none"
             (the paper250 models). docs/models.md, "The input path of a model trained on real logs".
+        learn_planned_model: with the input prior, the online learner (and Static's forward error)
+            learns the model the MPC plans with: the network at the clipped collective thrust,
+            against the next state less the rigid body's part
+            (``InputPriorDynamics.network_transition``). False: the network with the applied
+            thrusts, whose input path the plan does not use. Without the prior: no effect.
     """
 
     N: int = 20
@@ -252,10 +257,12 @@ class ActiveLearningOptions:
     gain_lock: str = "none"
     guard_rails: bool = True
     input_prior: str = "auto"
+    learn_planned_model: bool = False
 
     def __post_init__(self):
-        if not isinstance(self.guard_rails, bool | np.bool_):
-            raise ValueError(f"guard_rails: expected true or false, got {self.guard_rails!r}")
+        for name in ("guard_rails", "learn_planned_model"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise ValueError(f"{name}: expected true or false, got {getattr(self, name)!r}")
         if self.fixed_state_weights is not None:
             w = np.asarray(self.fixed_state_weights, float)
             if w.shape != (NX,) or not np.all(np.isfinite(w)) or not np.all(w >= 0):
@@ -319,6 +326,11 @@ def planning_dynamics(model, vehicle: Vehicle, input_prior: str = "auto"):
     if resolve_input_prior(input_prior, model) == "rigid_body":
         dynamics = InputPriorDynamics(dynamics, vehicle)
     return dynamics
+
+
+def _shifted(prediction: np.ndarray | None, offset: np.ndarray | None) -> np.ndarray | None:
+    """The network's one-step prediction ``(13,)`` plus the rigid body's part (None: none)."""
+    return prediction if prediction is None or offset is None else prediction + offset
 
 
 def _positive(value) -> bool:
@@ -456,7 +468,11 @@ class ActiveLearningMPC:
         self.config = MPCConfig.for_vehicle(vehicle, N=opt.N, horizon=opt.horizon,
                                             **_fixed_weight_fields(opt, uncertainty_aware))
         self.input_prior = resolve_input_prior(opt.input_prior, model)
-        self.solver = MPCSolver(self.config, planning_dynamics(model, vehicle, self.input_prior))
+        dynamics = planning_dynamics(model, vehicle, self.input_prior)
+        self.solver = MPCSolver(self.config, dynamics)
+        # the planned network's view of each observed transition, or None: the network as it is
+        self._network_transition = (dynamics.network_transition
+                                    if opt.learn_planned_model and self.input_prior == "rigid_body" else None)
         self.ut = UnscentedTransform(opt.alpha, opt.kappa, opt.beta)
         # compiled UT and one-point forward pass (same results as the numpy reference to round-off)
         self.fast = FastModelUT(model, self.ut) if opt.compiled else None
@@ -539,21 +555,25 @@ class ActiveLearningMPC:
         # the transition touches an untrusted estimate at either end: not learned from (guard rails)
         trusted = trusted and self._history[-self._lag][2]
         t0 = time.perf_counter()
+        target, offset = x_est, None
+        if self._network_transition is not None:
+            u_old, target = self._network_transition(x_old, u_old, x_est)
+            offset = x_est - target  # the rigid body's part, added back to the network's prediction
         if self.options.guard_rails and self.online_learning:
-            err = self.learner.observe(x_old, u_old, x_est, trusted=trusted)
+            err = self.learner.observe(x_old, u_old, target, trusted=trusted)
             self._last_layer = self.learner.last_layer
-            return err, self.learner.last_prediction, 0.0, time.perf_counter() - t0
+            return err, _shifted(self.learner.last_prediction, offset), 0.0, time.perf_counter() - t0
         if self.options.guard_rails and not trusted:  # (Static: no forward error against a prediction)
             return float("nan"), None, 0.0, 0.0
         if not self.online_learning:
             W, b = self._last_layer
             pred = (self.model.step(x_old, u_old, W, b) if self.fast is None else
                     self.fast.features_and_step(x_old, u_old, W, b)[1])
-            err = float(np.sum((aligned_next_state(x_est, pred) - pred) ** 2))
-            return err, pred, time.perf_counter() - t0, 0.0
-        err = self.learner.observe(x_old, u_old, x_est)
+            err = float(np.sum((aligned_next_state(target, pred) - pred) ** 2))
+            return err, _shifted(pred, offset), time.perf_counter() - t0, 0.0
+        err = self.learner.observe(x_old, u_old, target)
         self._last_layer = self.learner.last_layer
-        return err, self.learner.last_prediction, 0.0, time.perf_counter() - t0
+        return err, _shifted(self.learner.last_prediction, offset), 0.0, time.perf_counter() - t0
 
     def _uncertainty(self, x_est, u) -> tuple[np.ndarray, np.ndarray]:
         """UT covariance ``(12, 12)`` of the one-step prediction (with ``epistemic``: plus the

@@ -134,3 +134,59 @@ def test_the_controllers_plan_with_the_resolved_dynamics(vehicle, prior, expecte
                            model=shipped_model(vehicle, "discrete"),
                            options=ActiveLearningOptions(input_prior=prior))
     assert type(ctrl.solver.dynamics) is expected
+
+
+def test_network_transition_is_the_target_the_planned_step_is_fitted_to(prior):
+    """The planned step's error on an observed transition equals the network's error on its
+    ``network_transition`` (to round-off), whose input is the clipped collective on every rotor."""
+    rng = np.random.default_rng(5)
+    X = _tilted_states(rng, 6)
+    for where in ("inside", "above", "below"):
+        U = _inputs(prior, rng, 6, where)
+        X_next = X + rng.normal(0, 0.05, X.shape)
+        for x, u, x_next in zip(X, U, X_next, strict=True):
+            u_bar, target = prior.network_transition(x, u, x_next)
+            assert np.all(u_bar == u_bar[0])
+            assert u_bar[0] == pytest.approx(np.clip(u.mean(), *prior.band), abs=1e-15)
+            np.testing.assert_allclose(prior.learned.step(x[None], u_bar[None])[0] - target,
+                                       prior.step(x[None], u[None])[0] - x_next, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(target[6:10], x_next[6:10])  # the rigid part has no q rows
+
+
+def _observed(setup):
+    """The (x, u, x_next) the flight's learner was offered."""
+    from almpc.flight import build, fly
+
+    flight = build(setup)
+    seen, observe = [], flight.controller.learner.observe
+
+    def spy(x, u, x_next, **kw):
+        seen.append((np.array(x), np.array(u), np.array(x_next)))
+        return observe(x, u, x_next, **kw)
+
+    flight.controller.learner.observe = spy
+    return fly(setup, flight=flight), seen
+
+
+def test_the_learner_learns_the_planned_model_only_when_asked_and_only_with_the_prior():
+    from almpc.flight import FlightSetup
+
+    def setup(vehicle, planned):
+        return FlightSetup("adaptive", "default", "circle", vehicle=vehicle, duration=0.5, seed=0,
+                           options={"learn_planned_model": planned})
+
+    # the Crazyflie (prior on): equal-rotor clipped inputs and the target less the rigid part
+    record, seen = _observed(setup("crazyflie", True))
+    assert record.completed and len(seen) > 30
+    dynamics = InputPriorDynamics(LearnedDynamics(shipped_model("crazyflie", "discrete")), CF)
+    lo, hi = dynamics.band
+    for _, u, _ in seen:
+        assert np.all(u == u[0]) and lo <= u[0] <= hi
+    _, raw = _observed(setup("crazyflie", False))
+    assert max(np.ptp(u) for _, u, _ in raw) > 1e-4  # the applied thrusts differ per rotor
+    # paper250 (no prior): the option changes nothing, bit for bit
+    a, b = (_observed(setup("paper250", p))[0] for p in (False, True))
+    np.testing.assert_array_equal(a.x_true, b.x_true)
+    np.testing.assert_array_equal(a.u_applied, b.u_applied)
+    with pytest.raises(ValueError, match="learn_planned_model"):
+        ActiveLearningOptions(learn_planned_model="yes")

@@ -342,8 +342,8 @@ class InputPriorDynamics:
 
     ``m``, ``J`` and the allocation are the vehicle's nominal (identified) ones. Inside the band the
     collective response is the network's (the data identify it); the torque path is always the
-    rigid body's. The online learner and the unscented transform keep the network with the applied
-    input: this changes the MPC's plan only.
+    rigid body's. The unscented transform keeps the network with the applied input; the online
+    learner too, unless ``ActiveLearningOptions.learn_planned_model`` (:meth:`network_transition`).
 
     Args:
         learned: the wrapped :class:`LearnedDynamics`.
@@ -390,17 +390,30 @@ class InputPriorDynamics:
         inside = ((c > self.band[0]) & (c < self.band[1])).astype(float)
         return U, np.repeat(c_bar[:, None], 4, axis=1), inside
 
-    def step(self, X, U, params=None) -> np.ndarray:
+    def rigid_part(self, X, U) -> tuple[np.ndarray, np.ndarray]:
+        """The network's input ``U_bar (M, 4)`` [N] and the rigid body's addition to its next state
+        ``(M, 13)`` (p, v, w rows; q rows 0) for states ``X (M, 13)`` and thrusts ``U (M, 4)`` [N]."""
         U, U_bar, _ = self._split(U)
         X = np.asarray(X, float)
-        Xn = self.learned.step(X, U_bar, params)
         dU = U - U_bar
-        dv = self._kv * _thrust_axis(X[:, Q])[0] * dU.sum(axis=1)[:, None]
-        Xn[:, V] += dv
-        Xn[:, W] += dU @ self._Bw.T
+        offset = np.zeros((X.shape[0], NX))
+        offset[:, V] = self._kv * _thrust_axis(X[:, Q])[0] * dU.sum(axis=1)[:, None]
+        offset[:, W] = dU @ self._Bw.T
         if self._trapezoid:
-            Xn[:, P] += 0.5 * self.dt * dv
-        return Xn
+            offset[:, P] = 0.5 * self.dt * offset[:, V]
+        return U_bar, offset
+
+    def step(self, X, U, params=None) -> np.ndarray:
+        U_bar, offset = self.rigid_part(X, U)
+        return self.learned.step(np.asarray(X, float), U_bar, params) + offset
+
+    def network_transition(self, x, u, x_next) -> tuple[np.ndarray, np.ndarray]:
+        """One observed transition ``x (13,) --u (4,) [N]--> x_next (13,)`` as the network is asked to
+        predict it in the plan: its input ``u_bar (4,)`` and its target ``x_next`` less the rigid
+        body's part ``(13,)``. What the online learner learns from, so that it adapts the model the
+        MPC plans with (``step(x, u) = x_next`` exactly when the network maps ``x, u_bar`` to the target)."""
+        U_bar, offset = self.rigid_part(np.asarray(x, float)[None], np.asarray(u, float)[None])
+        return U_bar[0], np.asarray(x_next, float) - offset[0]
 
     def linearize(self, X, U, params=None):
         U, U_bar, inside = self._split(U)
