@@ -211,10 +211,12 @@ class ActiveLearningOptions:
             through an input map (``model.input_map``: the shipped Crazyflie model), else "none"
             (the paper250 models). docs/models.md, "The input path of a model trained on real logs".
         learn_planned_model: with the input prior, the online learner (and Static's forward error)
-            learns the model the MPC plans with: the network at the clipped collective thrust,
-            against the next state less the rigid body's part
+            learns the model the MPC plans with (default True): the network at the clipped
+            collective thrust, against the next state less the rigid body's part
             (``InputPriorDynamics.network_transition``). False: the network with the applied
-            thrusts, whose input path the plan does not use. Without the prior: no effect.
+            thrusts, whose input path the plan does not use (before; docs/models.md, "What the
+            online learner learns with the prior", for the flights that chose). Without the
+            prior: no effect.
     """
 
     N: int = 20
@@ -257,7 +259,7 @@ class ActiveLearningOptions:
     gain_lock: str = "none"
     guard_rails: bool = True
     input_prior: str = "auto"
-    learn_planned_model: bool = False
+    learn_planned_model: bool = True
 
     def __post_init__(self):
         for name in ("guard_rails", "learn_planned_model"):

@@ -343,7 +343,8 @@ class InputPriorDynamics:
     ``m``, ``J`` and the allocation are the vehicle's nominal (identified) ones. Inside the band the
     collective response is the network's (the data identify it); the torque path is always the
     rigid body's. The unscented transform keeps the network with the applied input; the online
-    learner too, unless ``ActiveLearningOptions.learn_planned_model`` (:meth:`network_transition`).
+    learner learns this planned model (:meth:`network_transition`;
+    ``ActiveLearningOptions.learn_planned_model=False``: the network with the applied input).
 
     Args:
         learned: the wrapped :class:`LearnedDynamics`.
