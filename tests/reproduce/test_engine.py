@@ -119,6 +119,26 @@ def test_redraw_reads_tasks_of_other_code_by_configuration_and_computes_nothing(
     assert len(results) == 2  # nothing was computed or written by the redraws
 
 
+def test_redraw_finds_a_task_whose_configuration_names_its_files_from_another_checkout(tmp_path):
+    """A task whose arguments hold the paths of the files it reads (the real-flight sections pass
+    the NanoBench CSVs) is found by a redraw from a checkout whose data lie elsewhere (same bytes)."""
+    code = tmp_path / "code"
+    code.mkdir()
+    (code / "model.py").write_text("GAIN = 1.0\n")
+    here, there, other = tmp_path / "a" / "f.csv", tmp_path / "b" / "f.csv", tmp_path / "b" / "g.csv"
+    for path in (here, there, other):
+        path.parent.mkdir(exist_ok=True)
+        path.write_text("t,x\n0,1\n")
+    first = Engine(tmp_path / "out", SerialExecutor(), progress=False, code_root=code)
+    assert first.call("posixpath:basename", {"p": str(here)}, files=(here,)) == "f.csv"
+    (code / "model.py").write_text("GAIN = 1.5\n")
+    redraw = Engine(tmp_path / "out", SerialExecutor(), progress=False, code_root=code, redraw=True)
+    assert redraw.call("posixpath:basename", {"p": str(there)}, files=(there,)) == "f.csv"
+    with pytest.raises(TaskFailed, match="not in the cache"):  # another file (name) is another task
+        redraw.call("posixpath:basename", {"p": str(other)}, files=(other,))
+    assert redraw.counts == {"cached": 1, "new": 0, "failed": 1}
+
+
 def test_a_task_asked_for_twice_at_once_runs_once_and_both_get_it_written(tmp_path, monkeypatch):
     """Two sections ask for the same task at once: it runs once, and the second request returns only
     once the result is on disk (it used to return when the result was computed, before the write:

@@ -414,8 +414,22 @@ def _file_digests(files) -> list[str]:
 def _config_key(kind: str, config, files) -> str:
     """What identifies a task apart from the code and its files' bytes: its kind, configuration and
     file names (names, not paths: the hash holds the bytes, so a checkout elsewhere reads the same
-    cache)."""
-    return canonical_json({"kind": kind, "config": config, "files": sorted(Path(f).name for f in files)})
+    cache). The task's file paths inside its configuration (a section passing the flights it reads
+    as arguments) count by name too."""
+    names = {str(f): Path(f).name for f in files}
+    return canonical_json({"kind": kind, "config": _paths_as_names(config, names),
+                           "files": sorted(names.values())})
+
+
+def _paths_as_names(value, names: dict[str, str]):
+    """``value`` (JSON-like) with every string that is a key of ``names`` replaced by its value."""
+    if isinstance(value, str):
+        return names.get(value, value)
+    if isinstance(value, dict):
+        return {k: _paths_as_names(v, names) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_paths_as_names(v, names) for v in value]
+    return value
 
 
 class RedrawIndex:
