@@ -214,9 +214,9 @@ class ActiveLearningOptions:
             learns the model the MPC plans with (default True): the network at the clipped
             collective thrust, against the next state less the rigid body's part
             (``InputPriorDynamics.network_transition``). False: the network with the applied
-            thrusts, whose input path the plan does not use (before; docs/models.md, "What the
-            online learner learns with the prior", for the flights that chose). Without the
-            prior: no effect.
+            thrusts, whose input path the plan does not use (the code before the option; the
+            flights that chose the default: docs/models.md, "What the online learner learns with
+            the prior"). Without the prior: no effect.
     """
 
     N: int = 20

@@ -74,6 +74,8 @@ def failure_counts(counters: dict) -> dict:
     """The failure counters of ``counters`` that are not 0 (:func:`is_failure_counter`): what the CLI
     warns about, the plot's title and the faults table list."""
     return {k: v for k, v in counters.items() if v and is_failure_counter(k)}
+
+
 _ARRAYS = {
     "t": 0,
     "x_true": NX,
