@@ -29,7 +29,15 @@ import numpy as np
 from almpc.systems.state import W
 
 from .lstm import logged_windows
-from .mlp import NY, NZ, NetworkFields, elu, network_input, next_state_from_output, validate_network_fields
+from .mlp import (
+    NY,
+    NZ,
+    NetworkFields,
+    network_input,
+    network_output,
+    next_state_from_output,
+    validate_network_fields,
+)
 
 PER_STEP = 7  # a history step: w (3) and u (4)
 
@@ -73,11 +81,7 @@ class HistoryMLP(NetworkFields):
         """``x_{t+1}`` ``(..., 13)`` from ``x (..., 13)``, ``u (..., 4)`` and the register
         ``W_hist (..., k, 3)``, ``U_hist (..., k, 4)`` (most recent first)."""
         z = np.concatenate([network_input(x, u), history_features(W_hist, U_hist)], axis=-1)
-        h = (z - self.input_mean) / self.input_std
-        for w, b in zip(self.weights[:-1], self.biases[:-1], strict=True):
-            h = elu(h @ w.T + b)
-        o = (h @ self.weights[-1].T + self.biases[-1]) * self.output_std + self.output_mean
-        return next_state_from_output(x, o, True, "normalised", self.dt, "euler")
+        return next_state_from_output(x, network_output(self, z), True, "normalised", self.dt, "euler")
 
     def predict(self, X_hist, U_hist, x0, U) -> np.ndarray:
         """Open-loop prediction ``(n, T+1, 13)`` (``x0`` first), the LSTM's signature.

@@ -165,7 +165,13 @@ class NetworkFields:
 def network_forward(model: NetworkFields, x, u) -> np.ndarray:
     """The whole network on ``z(x, u)``, de-normalised: ``(W_L phi + b_L) * output_std + output_mean``
     ``(..., n_out)`` from ``x (..., 13)``, ``u (..., 4)`` (the state as given: no heading frame)."""
-    h = (network_input(x, u) - model.input_mean) / model.input_std
+    return network_output(model, network_input(x, u))
+
+
+def network_output(model: NetworkFields, z) -> np.ndarray:
+    """The whole network on a given network input ``z (..., n_in)``, de-normalised ``(..., n_out)``
+    (:func:`network_forward` with ``z(x, u)``; a history model's ``z`` is wider)."""
+    h = (z - model.input_mean) / model.input_std
     for w, b in zip(model.weights[:-1], model.biases[:-1], strict=True):
         h = elu(h @ w.T + b)
     return (h @ model.weights[-1].T + model.biases[-1]) * model.output_std + model.output_mean
