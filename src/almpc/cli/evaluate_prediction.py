@@ -167,13 +167,14 @@ def _rmse_part(args, predictors: dict, flights: list, step_s: float, horizons: l
     _warn_skipped(args, evaluation.skipped)
     pooled = evaluation.pooled()
     evaluated = {m: v for m, v in pooled.items() if any(h["windows"] for h in v.values())}
-    _warn_diverged(args, pooled, windows=evaluation.diverged_windows())
+    diverged = evaluation.diverged_windows()
+    _warn_diverged(args, pooled, windows=diverged)
     compare = "discrete" in evaluated and "continuous" in evaluated
     wins = {horizon_key(h): win_counts(evaluation, h) for h in horizons} if compare else {}
     part = {"horizons": [horizon_key(h) for h in horizons], "stride_s": args.stride,
             "definition": POOLED_DEFINITION, "models": evaluated, "wins": wins,
             "per_group": evaluation.per_group(), "per_flight": evaluation.per_flight(),
-            "skipped": evaluation.skipped, "diverged_windows": evaluation.diverged_windows()}
+            "skipped": evaluation.skipped, "diverged_windows": diverged}
     lines = [format_table(evaluation)] + [format_wins(evaluation, h) for h in (horizons if compare else ())]
     return evaluation, part, lines
 
