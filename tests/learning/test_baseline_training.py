@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from almpc.learning.offline import TrainConfig, _config_signature, lstm_windows, train
+from almpc.learning.offline import TrainConfig, _config_signature, history_windows, train
 from almpc.learning.synthetic import synthetic_flights
 from almpc.models.lstm import LSTMDynamics
 from almpc.models.residual_physics import ResidualPhysicsMLP
@@ -48,7 +48,7 @@ def test_lstm_training_decreases_the_rollout_loss(flights):
     assert isinstance(result.model, LSTMDynamics) and result.model.history == 4
     losses = [h["train_loss"] for h in result.history]
     assert losses[-1] < 0.85 * losses[0]
-    X, U = lstm_windows(train_f, 0.01, config)
+    X, U = history_windows(train_f, 0.01, config)
     assert X.shape[1:] == (11, 13) and U.shape[1:] == (10, 4)
     assert result.metrics["train_samples"] == X.shape[0]
     assert set(result.metrics["val_one_step"]) == {"v_rmse", "w_rmse", "attitude_rmse_deg", "samples"}

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from almpc.learning.offline import TrainConfig, lstm_windows, train
+from almpc.learning.offline import TrainConfig, history_windows, train
 from almpc.learning.synthetic import synthetic_flights
 from almpc.models.files import check_model_fits, load_model, read_header, save_model
 from almpc.models.history_mlp import HistoryMLP, history_width
@@ -121,7 +121,7 @@ def test_training_learns_the_one_step_residual():
     assert isinstance(result.model, HistoryMLP) and result.model.history == 3
     losses = [h["train_loss"] for h in result.history]
     assert losses[-1] < 0.5 * losses[0]
-    X, U = lstm_windows(flights[:2], 0.01, config)
+    X, U = history_windows(flights[:2], 0.01, config)
     assert X.shape[1:] == (5, 13) and U.shape[1:] == (4, 4)  # 3 history steps, one predicted
     # the past rates and inputs take the stats of the current ones
     np.testing.assert_array_equal(result.model.input_std[14:21], result.model.input_std[7:14])

@@ -598,7 +598,7 @@ def one_step_errors(model, flights: list[FlightLog], dt: float) -> dict:
 
 
 # --- history models (the LSTM baseline, the history MLP): loss over windows after a history ------
-def lstm_windows(flights: list[FlightLog], dt: float, config: TrainConfig):
+def history_windows(flights: list[FlightLog], dt: float, config: TrainConfig):
     """``X (M, L+K+1, 13)``, ``U (M, L+K, 4)``: ``L = history`` logged steps, then the ``K`` predicted ones
     (``K = rollout_steps``, at least 1; every ``window_stride``-th window of
     :func:`datasets.transition_windows`)."""
@@ -617,7 +617,7 @@ def _lstm_loss(net, X, U, L: int, state_scale) -> torch.Tensor:
     return torch.mean(err * err)
 
 
-def _lstm_evaluate(net, X, U, L, state_scale) -> float:
+def _history_evaluate(net, X, U, L, state_scale) -> float:
     with torch.no_grad():
         total = 0.0
         chunk = max(1, _EVAL_CHUNK // 16)
@@ -644,10 +644,10 @@ def train_history_model(train_flights: list[FlightLog], val_flights: list[Flight
     generator = set_determinism(config.seed)
     dtype = _DTYPES[config.dtype]
     L = config.history
-    X, U = lstm_windows(train_flights, dt, config)
+    X, U = history_windows(train_flights, dt, config)
     norm = datasets.normalization(network_input(X[:, L], U[:, L]),
                                   datasets.discrete_targets(X[:, L], X[:, L + 1], True))
-    val = lstm_windows(val_flights, dt, config) if val_flights else None
+    val = history_windows(val_flights, dt, config) if val_flights else None
     data_sha = data_digest((X, U), val)
     net, state_scale = _history_net(config, norm, dt=dt, vehicle=vehicle, input_kind=input_kind, dtype=dtype)
     optimizer = torch.optim.Adam(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
@@ -670,7 +670,7 @@ def train_history_model(train_flights: list[FlightLog], val_flights: list[Flight
             total += value * idx.numel()
         train_time += time.perf_counter() - t0
         train_loss = total / Xt.shape[0]
-        val_loss = _lstm_evaluate(net, Xv, Uv, L, state_scale) if Xv is not None else train_loss
+        val_loss = _history_evaluate(net, Xv, Uv, L, state_scale) if Xv is not None else train_loss
         if not math.isfinite(val_loss):
             raise NonFiniteLossError(f"training: validation loss {val_loss} at epoch {epoch}; stopped, no "
                                      f"model written (expected a finite loss: lower the learning rate or "
@@ -697,7 +697,7 @@ def train_history_model(train_flights: list[FlightLog], val_flights: list[Flight
                "final_train_loss": history[-1]["train_loss"], "stopped_early": stopped_early,
                "train_samples": int(X.shape[0]), "train_time_s": train_time}
     if val is not None:
-        metrics["val_one_step"] = lstm_one_step_errors(model, *val)
+        metrics["val_one_step"] = history_one_step_errors(model, *val)
     metrics["unused_train_data"] = datasets.unused_rows(train_flights, dt, L + config.rollout_steps)
     return TrainResult(model, history, metrics, config, data_sha)
 
@@ -723,9 +723,9 @@ def _history_net(config: TrainConfig, norm, *, dt: float, vehicle: str, input_ki
     return net, torch.as_tensor(norm.output_std, dtype=dtype)
 
 
-def lstm_one_step_errors(model, X, U) -> dict:
-    """As :func:`one_step_errors` for the LSTM on windows ``X (M, L+K+1, 13)``, ``U (M, L+K, 4)``: the step
-    after the history."""
+def history_one_step_errors(model, X, U) -> dict:
+    """As :func:`one_step_errors` for a history model (LSTM, history MLP) on windows
+    ``X (M, L+K+1, 13)``, ``U (M, L+K, 4)``: the step after the history."""
     from almpc.geometry import quaternion as qt
     from almpc.learning.metrics import component_rmse
 
